@@ -4,6 +4,7 @@
 
 pub mod batch;
 pub mod eval;
+pub mod export;
 pub mod hub;
 pub mod label;
 pub mod models;

@@ -149,6 +149,11 @@ impl GraphBuilder {
         &mut self.graph
     }
 
+    /// The default-domain opset the graph is built for.
+    pub fn opset(&self) -> i64 {
+        self.opset
+    }
+
     /// Finishes the model (IR version 8).
     pub fn build(&self) -> OnnxModel {
         OnnxModel {
