@@ -561,6 +561,44 @@ pub fn snap_to_labels(mask: &Mask, labels: &LabelMap, threshold: f64) -> Result<
     Ok(mask_from(mask.width(), mask.height(), data))
 }
 
+/// Resizes a mask to `w × h` by bilinear interpolation of its 0/1 values (pixel centres map to
+/// pixel centres) and a 0.5 threshold: boundaries stay smooth when a working-resolution mask is
+/// brought back to a larger photo, where nearest-neighbour would give staircases of the working
+/// pixel size. Same-size input is returned unchanged; an empty mask or target gives an empty mask.
+pub fn resize_mask_bilinear(m: &Mask, w: usize, h: usize) -> Mask {
+    let (sw, sh) = (m.width(), m.height());
+    if (sw, sh) == (w, h) {
+        return m.clone();
+    }
+    if sw == 0 || sh == 0 || w == 0 || h == 0 {
+        return Mask::new(w, h);
+    }
+    // Per axis: the two source indices and the weight of the second.
+    let taps = |dst: usize, src: usize| -> Vec<(usize, usize, f32)> {
+        let scale = src as f32 / dst as f32;
+        (0..dst)
+            .map(|d| {
+                let x = ((d as f32 + 0.5) * scale - 0.5).max(0.0);
+                let i0 = (x.floor() as usize).min(src - 1);
+                let i1 = (i0 + 1).min(src - 1);
+                (i0, i1, x - i0 as f32)
+            })
+            .collect()
+    };
+    let (xs, ys) = (taps(w, sw), taps(h, sh));
+    let src = m.as_slice();
+    let v = |x: usize, y: usize| if src[y * sw + x] { 1.0f32 } else { 0.0 };
+    let mut out = Vec::with_capacity(w * h);
+    for &(y0, y1, fy) in &ys {
+        for &(x0, x1, fx) in &xs {
+            let top = v(x0, y0) * (1.0 - fx) + v(x1, y0) * fx;
+            let bot = v(x0, y1) * (1.0 - fx) + v(x1, y1) * fx;
+            out.push(top * (1.0 - fy) + bot * fy >= 0.5);
+        }
+    }
+    Mask::from_raw(w, h, out).unwrap_or_else(|_| Mask::new(w, h))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -944,5 +982,38 @@ mod tests {
                 prop_assert!(comps.labels()[(h - 1) * w..].contains(&l));
             }
         }
+    }
+
+    #[test]
+    fn bilinear_mask_resize_keeps_regions_and_smooths_steps() {
+        // A diagonal half-plane at 8×8 brought to 64×64.
+        let mut m = Mask::new(8, 8);
+        for y in 0..8 {
+            for x in 0..8 {
+                m.set(x, y, x + y >= 8);
+            }
+        }
+        let big = resize_mask_bilinear(&m, 64, 64);
+        assert_eq!((big.width(), big.height()), (64, 64));
+        // Far corners keep their values.
+        assert!(!big.get(0, 0) && big.get(63, 63));
+        // The free area stays close to the source's share (28/64 of the pixels).
+        let frac = big.as_slice().iter().filter(|&&v| v).count() as f64 / 4096.0;
+        assert!((frac - 28.0 / 64.0).abs() < 0.02, "free share {frac}");
+        // Nearest-neighbour would step in 8-pixel stairs; here consecutive rows' boundaries move
+        // by at most 2 pixels.
+        let edge = |y: usize| (0..64).find(|&x| big.get(x, y)).map(|x| x as i64);
+        for y in 1..64 {
+            if let (Some(a), Some(b)) = (edge(y - 1), edge(y)) {
+                assert!((a - b).abs() <= 2, "row {y}: {a} -> {b}");
+            }
+        }
+        // Same size: unchanged; empty target: empty.
+        assert_eq!(resize_mask_bilinear(&m, 8, 8), m);
+        assert_eq!(resize_mask_bilinear(&m, 0, 5).width(), 0);
+        // Downscaling a constant mask stays constant.
+        let mut full = Mask::new(10, 6);
+        full.as_mut_slice().iter_mut().for_each(|v| *v = true);
+        assert!(resize_mask_bilinear(&full, 3, 2).as_slice().iter().all(|&v| v));
     }
 }

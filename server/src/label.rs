@@ -256,7 +256,7 @@ impl Labeller {
         let out = run(&input, &params)?;
         t.pipeline_ms = ms(t0);
         let t0 = Instant::now();
-        let mask = resize_mask_nearest(&out.mask, w0, h0);
+        let mask = freespace_core::postprocess::resize_mask_bilinear(&out.mask, w0, h0);
         t.upsample_ms = ms(t0);
         t.total_ms = ms(t_all);
         Ok(Labelled { mask, depth, work_size: (w, h), timings: t, models, notes: out.notes })

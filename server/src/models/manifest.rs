@@ -560,10 +560,11 @@ pub mod presets {
         }
     }
 
-    /// PyDNet++ indoor (`../shared/models/pydnet_pp_indoor.onnx`). Long side 640 (448×640 for
-    /// 4:3, the size it was trained and verified at): although the labeller works at 512 px,
-    /// the upsampled input gives better depth — hospital mean IoU 0.824 at 640 against 0.821 at
-    /// 512, for ~30 ms more per photo (82 ms median at 640 on 2 threads).
+    /// PyDNet++ indoor (`../shared/models/pydnet_pp_indoor.onnx`). Long side 768 (576×768 for
+    /// 4:3; it was trained at 448×640): although the labeller works at 512 px, the upsampled
+    /// input gives better depth for the ground plane. Hospital mean IoU of the default mode on
+    /// the `train` split (where it was chosen): 0.817 / 0.820 / 0.828 / 0.825 / 0.828 at long
+    /// side 512 / 640 / 768 / 896 / 1024; 768 costs ~40 % more depth time than 640.
     pub fn pydnet() -> Manifest {
         Manifest {
             role: Role::Depth,
@@ -577,7 +578,7 @@ pub mod presets {
                 range: ColorRange::Unit,
                 mean: None,
                 std: None,
-                size: SizePolicy::MultipleOf { multiple: 64, long_side: 640 },
+                size: SizePolicy::MultipleOf { multiple: 64, long_side: 768 },
                 fit: Fit::Stretch,
                 pad: None,
             },
@@ -635,7 +636,15 @@ pub mod presets {
         }
     }
 
-    /// DeepLabV3-MobileNetV2 ADE20K as a floor prior: classes 4 (floor) and 29 (rug).
+    /// ADE20K classes (this export's indices: 0 = other, 1 = wall, …) a robot can drive on:
+    /// 4 floor, 7 road, 12 sidewalk, 14 earth, 29 rug, 53 path, 55 runway. Chosen a priori as
+    /// the ground-surface classes of ADE20K's 150; against floor + rug alone it measured +0.004
+    /// mean IoU on hospital (+0.003 on its `train` split; the gain is road and sidewalk, which
+    /// DeepLab gives to glossy or outdoor-looking floors).
+    pub const ADE20K_WALKABLE: [usize; 7] = [4, 7, 12, 14, 29, 53, 55];
+
+    /// DeepLabV3-MobileNetV2 ADE20K as a floor prior: the walkable-ground classes
+    /// [`ADE20K_WALKABLE`] (floor, road, sidewalk, earth, rug, path, runway).
     ///
     /// `models import` removes the graph's final bilinear `Resize` (129² → 513²,
     /// `align_corners`), so `logits` is `[1,151,129,129]` at stride 4 and the prior is computed on
@@ -646,7 +655,7 @@ pub mod presets {
             role: Role::SemanticPrior,
             file: "model.onnx".into(),
             name: Some("deeplabv3_ade20k".into()),
-            description: "DeepLabV3-MobileNetV2 trained on ADE20K (151 classes, 0 = other); floor prior = P(floor) + P(rug); logits [1,151,129,129] (stride 4, align_corners; the graph's final 129->513 Resize removed by `models import`)".into(),
+            description: "DeepLabV3-MobileNetV2 trained on ADE20K (151 classes, 0 = other); floor prior = P(floor, road, sidewalk, earth, rug, path, runway); logits [1,151,129,129] (stride 4, align_corners; the graph's final 129->513 Resize removed by `models import`)".into(),
             source: "TF Hub lite-model/deeplabv3-mobilenetv2-ade20k/1 (Apache-2.0), see ../shared/models/MODELS.md".into(),
             input: deeplab_input(),
             depth: None,
@@ -654,7 +663,7 @@ pub mod presets {
             segmenter: None,
             semantic_prior: Some(SemanticPriorSpec {
                 output: "logits".into(),
-                floor_classes: vec![4, 29],
+                floor_classes: ADE20K_WALKABLE.to_vec(),
                 activation: Activation::Softmax,
                 num_classes: Some(151),
                 grid: LogitGrid::AlignCorners,

@@ -104,7 +104,7 @@ fn presets_roundtrip_through_toml() {
             .semantic_prior
             .as_ref()
             .map(|p| p.floor_classes.clone()),
-        Some(vec![4, 29])
+        Some(vec![4, 7, 12, 14, 29, 53, 55])
     );
 }
 
