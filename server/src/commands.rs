@@ -71,6 +71,10 @@ pub struct LabelArgs {
     /// Run the semantic prior once (no mirrored second run): faster, slightly less accurate.
     #[arg(long)]
     no_flip: bool,
+    /// Run the depth model and the semantic prior one after the other, each with every core
+    /// (default with --jobs 1: at the same time, each with half of the cores; same masks).
+    #[arg(long)]
+    sequential_models: bool,
 }
 
 fn none_or(s: &str) -> Option<String> {
@@ -106,6 +110,7 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         features,
         work_long_side: a.work_size,
         semantic_flip: !a.no_flip,
+        concurrent_models: !a.sequential_models && a.jobs <= 1,
         params,
         ..Default::default()
     };

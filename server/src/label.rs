@@ -61,6 +61,10 @@ pub struct LabellerConfig {
     /// Average the semantic prior with its run on the mirrored photo (test-time flip: +0.006
     /// mean IoU on hospital, at twice the segmenter's cost).
     pub semantic_flip: bool,
+    /// Run the depth model and the semantic prior at the same time on two threads (each session
+    /// then gets half the intra-op threads when `threads` is 0); results are identical to the
+    /// sequential order, only the wall-clock time differs.
+    pub concurrent_models: bool,
 }
 
 impl Default for LabellerConfig {
@@ -74,6 +78,7 @@ impl Default for LabellerConfig {
             params: PipelineParams::default(),
             threads: 0,
             semantic_flip: true,
+            concurrent_models: true,
         }
     }
 }
@@ -142,7 +147,12 @@ impl Labeller {
     /// Loads the configured models from `models_dir`. A configured model that is missing is
     /// an error; use [`Labeller::from_models_dir_lenient`] to degrade instead.
     pub fn from_models_dir(models_dir: &Path, config: LabellerConfig) -> Result<Self, LabelError> {
-        let sc = SessionConfig::with_threads(config.threads);
+        let both = config.concurrent_models && config.depth.is_some() && config.semantic_prior.is_some();
+        let threads = match (config.threads, both) {
+            (0, true) => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
+            (t, _) => t,
+        };
+        let sc = SessionConfig::with_threads(threads);
         let depth = open_dir(models_dir, &config.depth)?.map(|p| DepthModel::open(&p, &sc)).transpose()?;
         let semantic =
             open_dir(models_dir, &config.semantic_prior)?.map(|p| SemanticPriorModel::open(&p, &sc)).transpose()?;
@@ -202,37 +212,59 @@ impl Labeller {
         let work = resize_rgb(rgb, w, h);
         t.resize_ms = ms(t0);
         let mut models = Vec::new();
-        let depth = match (sensor_depth, &mut self.depth) {
+        // Depth and the semantic prior are independent: run them concurrently when configured.
+        let flip = self.config.semantic_flip;
+        let want_sem = params.mode == Mode::Geometric;
+        let depth_model = if sensor_depth.is_none() { self.depth.as_mut() } else { None };
+        let sem_model = if want_sem { self.semantic.as_mut() } else { None };
+        let run_depth = |m: &mut DepthModel| -> Result<(DepthMap, f64, String), LabelError> {
+            let t0 = Instant::now();
+            let d = m.predict(&work)?;
+            Ok((d, ms(t0), m.handle().name().to_string()))
+        };
+        let run_sem = |m: &mut SemanticPriorModel| -> Result<(Vec<f32>, f64, String), LabelError> {
+            let t0 = Instant::now();
+            let mut prob = m.predict(&work)?.probability;
+            if flip {
+                let flipped = m.predict(&mirror(&work))?.probability;
+                for y in 0..h {
+                    for x in 0..w {
+                        prob[y * w + x] = 0.5 * (prob[y * w + x] + flipped[y * w + (w - 1 - x)]);
+                    }
+                }
+            }
+            Ok((prob, ms(t0), m.handle().name().to_string()))
+        };
+        let (depth_out, sem_out) = match (depth_model, sem_model) {
+            (Some(dm), Some(sm)) if self.config.concurrent_models => std::thread::scope(|s| {
+                let job = s.spawn(|| run_depth(dm));
+                let sem = run_sem(sm);
+                let depth = job.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+                (Some(depth), Some(sem))
+            }),
+            (dm, sm) => (dm.map(run_depth), sm.map(run_sem)),
+        };
+        let depth = match (sensor_depth, depth_out) {
             (Some(d), _) => {
                 models.push("sensor depth".to_string());
                 Some(resize_depth_nearest(d, w, h))
             }
-            (None, Some(m)) => {
-                let t0 = Instant::now();
-                let d = m.predict(&work)?;
-                t.depth_ms = ms(t0);
-                models.push(m.handle().name().to_string());
+            (None, Some(r)) => {
+                let (d, t_ms, name) = r?;
+                t.depth_ms = t_ms;
+                models.push(name);
                 Some(d)
             }
             (None, None) => None,
         };
-        let semantic = match (&mut self.semantic, params.mode) {
-            (Some(m), Mode::Geometric) => {
-                let t0 = Instant::now();
-                let mut prob = m.predict(&work)?.probability;
-                if self.config.semantic_flip {
-                    let flipped = m.predict(&mirror(&work))?.probability;
-                    for y in 0..h {
-                        for x in 0..w {
-                            prob[y * w + x] = 0.5 * (prob[y * w + x] + flipped[y * w + (w - 1 - x)]);
-                        }
-                    }
-                }
-                t.semantic_ms = ms(t0);
-                models.push(m.handle().name().to_string());
+        let semantic = match sem_out {
+            Some(r) => {
+                let (prob, t_ms, name) = r?;
+                t.semantic_ms = t_ms;
+                models.push(name);
                 Some(prob)
             }
-            _ => None,
+            None => None,
         };
         let mut grids: Vec<CoreGrid> = Vec::new();
         if let Some(m) = &mut self.features {
@@ -337,6 +369,50 @@ mod tests {
         assert!(out.notes.iter().any(|n| n.contains("RGB-only")));
         let bad = DepthMap::filled(10, 10, 1.0, freespace_core::image::DepthScale::Metric);
         assert!(matches!(l.label(&s.rgb, Some(&bad)), Err(LabelError::DepthSize { .. })));
+    }
+
+    #[test]
+    fn concurrent_and_sequential_models_give_the_same_labels() {
+        if !crate::runtime::available_or_skip("concurrent_and_sequential_models_give_the_same_labels") {
+            return;
+        }
+        use crate::onnx::fixtures;
+        let dir = tempfile::tempdir().unwrap();
+        let size = "size = { policy = \"multiple_of\", multiple = 4, long_side = 64 }";
+        let d = dir.path().join("depth_fx");
+        std::fs::create_dir_all(&d).unwrap();
+        fixtures::depth("image", "depth", 2.0, 0.5).save(&d.join("model.onnx")).unwrap();
+        std::fs::write(
+            d.join("manifest.toml"),
+            format!("role = \"depth\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n{size}\n[depth]\noutput = \"depth\"\nkind = \"depth\"\n"),
+        )
+        .unwrap();
+        let p = dir.path().join("prior_fx");
+        std::fs::create_dir_all(&p).unwrap();
+        fixtures::segmenter("image", "logits", 4, &[1.0, -1.0], &[0.0, 0.3], false).save(&p.join("model.onnx")).unwrap();
+        std::fs::write(
+            p.join("manifest.toml"),
+            format!("role = \"semantic_prior\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n{size}\n[semantic_prior]\noutput = \"logits\"\nfloor_classes = [1]\nactivation = \"softmax\"\n"),
+        )
+        .unwrap();
+        let s = render(&SceneParams { width: 160, height: 120, seed: 5, ..Default::default() });
+        let mut outs = Vec::new();
+        for concurrent in [true, false] {
+            let cfg = LabellerConfig {
+                depth: Some("depth_fx".into()),
+                semantic_prior: Some("prior_fx".into()),
+                concurrent_models: concurrent,
+                ..Default::default()
+            };
+            let mut l = Labeller::from_models_dir(dir.path(), cfg).unwrap();
+            let out = l.label(&s.rgb, None).unwrap();
+            assert!(out.timings.depth_ms > 0.0 && out.timings.semantic_ms > 0.0);
+            outs.push(out);
+        }
+        assert_eq!(outs[0].models, vec!["depth_fx".to_string(), "prior_fx".to_string()]);
+        assert_eq!(outs[0].models, outs[1].models);
+        assert_eq!(outs[0].mask, outs[1].mask);
+        assert_eq!(outs[0].depth.as_ref().map(|d| d.as_slice().to_vec()), outs[1].depth.as_ref().map(|d| d.as_slice().to_vec()));
     }
 
     #[test]

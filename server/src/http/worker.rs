@@ -252,8 +252,10 @@ struct Worker {
 }
 
 fn load(config: &PoolConfig) -> (Worker, Vec<String>, Vec<String>) {
+    // Workers already split the cores between them; within one, the models run in turn.
     let lc = LabellerConfig {
         threads: config.threads,
+        concurrent_models: false,
         ..Default::default()
     };
     let mut notes = Vec::new();

@@ -638,9 +638,10 @@ pub mod presets {
 
     /// ADE20K classes (this export's indices: 0 = other, 1 = wall, …) a robot can drive on:
     /// 4 floor, 7 road, 12 sidewalk, 14 earth, 29 rug, 53 path, 55 runway. Chosen a priori as
-    /// the ground-surface classes of ADE20K's 150; against floor + rug alone it measured +0.004
-    /// mean IoU on hospital (+0.003 on its `train` split; the gain is road and sidewalk, which
-    /// DeepLab gives to glossy or outdoor-looking floors).
+    /// the ground-surface classes of ADE20K's 150; against floor + rug alone, `freespace label`
+    /// + `eval` on hospital measured 0.814 → 0.820 on its `train` split and 0.824 → 0.829 on
+    /// all 65 (the gain is road and sidewalk, which DeepLab gives to glossy or outdoor-looking
+    /// floors).
     pub const ADE20K_WALKABLE: [usize; 7] = [4, 7, 12, 14, 29, 53, 55];
 
     /// DeepLabV3-MobileNetV2 ADE20K as a floor prior: the walkable-ground classes
