@@ -2,6 +2,7 @@
 
 mod commands;
 mod http;
+mod self_train;
 mod train_cmd;
 
 use std::path::PathBuf;
@@ -38,6 +39,9 @@ enum Command {
     Positives(freespace_logs::cli::PositivesArgs),
     /// Train a segmenter (SegFormer-B0) on photos and free-space masks; export ONNX + manifest.
     Train(train_cmd::TrainArgs),
+    /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
+    /// photo with it (self-training; no ground truth is read).
+    SelfTrain(self_train::SelfTrainArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(http::cli::ServeArgs),
     /// Model provisioning and checks.
@@ -450,6 +454,7 @@ fn main() -> Result<()> {
         }
         Command::Eval(a) => commands::eval(a),
         Command::Train(a) => train_cmd::run(a),
+        Command::SelfTrain(a) => self_train::run(a),
         Command::Positives(a) => match freespace_logs::cli::run(a) {
             Ok(code) => {
                 if code != std::process::ExitCode::SUCCESS {

@@ -1,7 +1,9 @@
 //! The README's headline on real photos: `freespace label` + `freespace eval` on
 //! `../shared/data/hospital` (65 photos, evaluation-only data that never enters the repository)
 //! with the default models must reach the target — mean IoU ≥ 0.83 on all 65 and above
-//! the ADE20K floor class alone (0.801) — and ≥ 0.85 on the `val` split.
+//! the ADE20K floor class alone (0.801) — and ≥ 0.85 on the `val` split; and without any
+//! semantic model, `freespace self-train` (depth + EfficientNet-Lite0 features, self-trained on
+//! its own masks) must reach the 0.70.
 //!
 //! Skips with a message when `../shared/data/hospital` or the imported models
 //! (`scripts/setup.sh` imports them from `../shared/models`) are absent.
@@ -43,29 +45,38 @@ fn mean_iou(out: &str) -> f64 {
         .unwrap_or_else(|| panic!("cannot read the mean IoU of: {line}"))
 }
 
-#[test]
-fn hospital_default_mode_reaches_the_target() {
+/// The hospital folder when it and the named models are present; otherwise prints why `test`
+/// is skipped.
+fn hospital(test: &str, models: &[&str]) -> Option<PathBuf> {
     let data = repo().join("../shared/data/hospital");
     if !data.join("images").is_dir() {
         eprintln!(
-            "SKIP hospital_default_mode_reaches_the_target: {} not found (evaluation data lives beside the repository, in ../shared)",
+            "SKIP {test}: {} not found (evaluation data lives beside the repository, in ../shared)",
             data.display()
         );
-        return;
+        return None;
     }
-    let models = freespace_server::models::default_models_dir();
-    for m in ["pydnet_indoor", "deeplabv3_ade20k"] {
-        if !models.join(m).join("manifest.toml").is_file() {
+    let dir = freespace_server::models::default_models_dir();
+    for m in models {
+        if !dir.join(m).join("manifest.toml").is_file() {
             eprintln!(
-                "SKIP hospital_default_mode_reaches_the_target: {} has no {m} (scripts/setup.sh imports it from ../shared/models)",
-                models.display()
+                "SKIP {test}: {} has no {m} (scripts/setup.sh imports it from ../shared/models)",
+                dir.display()
             );
-            return;
+            return None;
         }
     }
-    if !freespace_server::runtime::available_or_skip("hospital_default_mode_reaches_the_target") {
+    freespace_server::runtime::available_or_skip(test).then_some(data)
+}
+
+#[test]
+fn hospital_default_mode_reaches_the_target() {
+    let Some(data) = hospital(
+        "hospital_default_mode_reaches_the_target",
+        &["pydnet_indoor", "deeplabv3_ade20k"],
+    ) else {
         return;
-    }
+    };
     let tmp = tempfile::tempdir().expect("tmp");
     let out = tmp.path().join("masks");
     let (images, masks) = (data.join("images"), data.join("masks"));
@@ -84,4 +95,30 @@ fn hospital_default_mode_reaches_the_target() {
     println!("hospital default mode: all 65 mean IoU {all:.3}, val {val:.3}");
     assert!(all >= 0.83, "all 65: mean IoU {all:.3} < 0.83");
     assert!(val >= 0.85, "val: mean IoU {val:.3} < 0.85");
+}
+
+#[test]
+fn hospital_self_training_without_a_semantic_model_reaches_0_70() {
+    let Some(data) = hospital(
+        "hospital_self_training_without_a_semantic_model_reaches_0_70",
+        &["pydnet_indoor", "efficientnet_lite0"],
+    ) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("masks");
+    let s = |p: &Path| p.display().to_string();
+    run(&["self-train", &s(&data.join("images")), "--out", &s(&out)]);
+    let masks = s(&data.join("masks"));
+    let all = mean_iou(&run(&["eval", "--pred", &s(&out), "--gt", &masks]));
+    let first = mean_iou(&run(&[
+        "eval",
+        "--pred",
+        &s(&out.join("self-train/pass1")),
+        "--gt",
+        &masks,
+    ]));
+    println!("hospital without a semantic model: first pass {first:.3}, self-trained {all:.3}");
+    assert!(all >= 0.70, "self-trained: mean IoU {all:.3} < 0.70");
+    assert!(all > first, "self-training did not improve on its first pass ({first:.3} -> {all:.3})");
 }
