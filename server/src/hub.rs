@@ -17,7 +17,7 @@
 //! |---|---|---|---|
 //! | `depth_anything_v2_small` | `onnx-community/depth-anything-v2-small` | `onnx/model.onnx` (99 MB) | depth, `kind = "disparity"` |
 //! | `dpt_large` | `Xenova/dpt-large` | `onnx/model.onnx` | depth, `kind = "disparity"` |
-//! | `segformer_b0_ade` | `Xenova/segformer-b0-finetuned-ade-512-512` | `onnx/model.onnx` | semantic prior, floor = 3 + rug = 28 |
+//! | `segformer_b0_ade` | `Xenova/segformer-b0-finetuned-ade-512-512` | `onnx/model.onnx` | semantic prior, walkable ground (floor 3, road 6, sidewalk 11, earth 13, rug 28, path 52, runway 54) |
 //! | `segformer_b0_ade_segmenter` | same file | | segmenter, free class 3 |
 //!
 //! Depth Anything V2 and DPT (MiDaS-style) predict relative inverse depth (`predicted_depth`,
@@ -238,7 +238,9 @@ pub fn catalog() -> Vec<HubModel> {
     );
     prior.semantic_prior = Some(SemanticPriorSpec {
         output: "logits".into(),
-        floor_classes: vec![3, 28],
+        // The walkable-ground classes of the DeepLab preset, in HF's 150-class indexing
+        // (no "other" class: one less).
+        floor_classes: crate::models::manifest::presets::ADE20K_WALKABLE.iter().map(|c| c - 1).collect(),
         activation: Activation::Softmax,
         num_classes: Some(150),
         grid: LogitGrid::HalfPixel,
@@ -845,7 +847,7 @@ mod tests {
         let man = Manifest::load(&dir).expect("manifest");
         assert_eq!(
             man.semantic_prior.as_ref().map(|s| s.floor_classes.clone()),
-            Some(vec![3, 28])
+            Some(vec![3, 6, 11, 13, 28, 52, 54])
         );
         // The folder opens as a semantic prior and runs (when ONNX Runtime is installed).
         if crate::runtime::available_or_skip("downloads_through_a_redirect_and_writes_the_manifest")
