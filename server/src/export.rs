@@ -253,6 +253,13 @@ impl Ex<'_> {
             None => y,
         })
     }
+    /// An attention projection `prefix.{weight,bias}` of `[N, n, C]`, split into `heads` heads
+    /// of `d` channels (`[N, n, heads, d]`) and transposed by `perm`.
+    fn heads(&mut self, x: &str, prefix: &str, n: i64, heads: usize, d: usize, perm: &[i64]) -> Result<String> {
+        let y = self.linear(x, &format!("{prefix}.weight"), Some(&format!("{prefix}.bias")))?;
+        let y = self.reshape(&y, &[0, n, heads as i64, d as i64]);
+        Ok(self.transpose(&y, perm))
+    }
     /// Channels-first `W x + b` on `[N, in, n]` → `[N, out, n]` (W `[out, in]` as stored).
     fn linear_cf(&mut self, x: &str, w: &str, b: &str) -> Result<String> {
         let wn = self.init(w)?;
@@ -506,13 +513,7 @@ pub fn export_segformer(
         for j in 0..cfg.depths[i] {
             let b = format!("segformer.encoder.block.{i}.{j}");
             let xn = e.layer_norm(&t, &format!("{b}.layer_norm_1"), segformer::LN_EPS)?;
-            let q = e.linear(
-                &xn,
-                &format!("{b}.attention.self.query.weight"),
-                Some(&format!("{b}.attention.self.query.bias")),
-            )?;
-            let q = e.reshape(&q, &[0, n, heads as i64, d as i64]);
-            let q = e.transpose(&q, &[0, 2, 1, 3]);
+            let q = e.heads(&xn, &format!("{b}.attention.self.query"), n, heads, d, &[0, 2, 1, 3])?;
             let (kv, nk) = if sr > 1 {
                 let m = e.transpose(&xn, &[0, 2, 1]);
                 let m = e.reshape(&m, &[0, c as i64, hh as i64, ww as i64]);
@@ -539,20 +540,8 @@ pub fn export_segformer(
             } else {
                 (xn.clone(), n)
             };
-            let k_ = e.linear(
-                &kv,
-                &format!("{b}.attention.self.key.weight"),
-                Some(&format!("{b}.attention.self.key.bias")),
-            )?;
-            let k_ = e.reshape(&k_, &[0, nk, heads as i64, d as i64]);
-            let k_ = e.transpose(&k_, &[0, 2, 3, 1]);
-            let v = e.linear(
-                &kv,
-                &format!("{b}.attention.self.value.weight"),
-                Some(&format!("{b}.attention.self.value.bias")),
-            )?;
-            let v = e.reshape(&v, &[0, nk, heads as i64, d as i64]);
-            let v = e.transpose(&v, &[0, 2, 1, 3]);
+            let k_ = e.heads(&kv, &format!("{b}.attention.self.key"), nk, heads, d, &[0, 2, 3, 1])?;
+            let v = e.heads(&kv, &format!("{b}.attention.self.value"), nk, heads, d, &[0, 2, 1, 3])?;
             let sc = e.g.op("MatMul", &[&q, &k_], vec![]);
             let scale = e.const_f32(&[], &[1.0 / (d as f32).sqrt()]);
             let sc = e.g.op("Mul", &[&sc, &scale], vec![]);

@@ -110,14 +110,7 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
     }
 
     // 2. Held-out split over the photos that have a first-pass mask.
-    let mut stems: Vec<String> = std::fs::read_dir(&pass1)
-        .with_context(|| format!("reading {}", pass1.display()))?
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x.eq_ignore_ascii_case("png")))
-        .filter_map(|p| p.file_stem().map(|st| st.to_string_lossy().into_owned()))
-        .collect();
-    stems.sort();
+    let stems = freespace_server::eval::png_stems(&pass1)?;
     if stems.len() < 2 {
         bail!(
             "self-train needs at least 2 labelled photos, found {} in {}",
