@@ -7,7 +7,8 @@
 //! - `semantic`: the DeepLab floor prior (letterbox, inference, soft-max on the logit grid,
 //!   resampling);
 //! - `pipeline`: the pure `freespace_core` pipeline on the models' outputs;
-//! - `label_end_to_end`: `Labeller::label` on the 640×480 photo.
+//! - `label_end_to_end`: `Labeller::label` on the 640×480 photo (depth and prior concurrently,
+//!   test-time flip); `label_end_to_end_no_flip`: the same with one segmenter run.
 //!
 //! Run: `cargo bench -p freespace-server --bench label` (`FREESPACE_MODELS=DIR` for another
 //! models folder, `FREESPACE_BENCH_THREADS=N` for ONNX Runtime intra-op threads, default 0 =
@@ -95,17 +96,22 @@ fn stages(c: &mut Criterion) {
             b.iter(|| run(black_box(&input), &params).map(|o| o.mask.width()))
         });
     }
-    let config = LabellerConfig {
-        threads: threads(),
-        ..Default::default()
-    };
-    match Labeller::from_models_dir(&dir, config) {
-        Ok(mut l) => {
-            g.bench_function("label_end_to_end", |b| {
-                b.iter(|| l.label(black_box(&scene.rgb), None).map(|o| o.mask.width()))
-            });
+    // End to end as `freespace label --jobs 1` runs it (depth and prior concurrently), with
+    // the default test-time flip and without it (`--no-flip`).
+    for (name, flip) in [("label_end_to_end", true), ("label_end_to_end_no_flip", false)] {
+        let config = LabellerConfig {
+            threads: threads(),
+            semantic_flip: flip,
+            ..Default::default()
+        };
+        match Labeller::from_models_dir(&dir, config) {
+            Ok(mut l) => {
+                g.bench_function(name, |b| {
+                    b.iter(|| l.label(black_box(&scene.rgb), None).map(|o| o.mask.width()))
+                });
+            }
+            Err(e) => eprintln!("SKIP {name}: {e}"),
         }
-        Err(e) => eprintln!("SKIP label_end_to_end: {e}"),
     }
     g.finish();
 }
