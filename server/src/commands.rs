@@ -72,7 +72,8 @@ pub struct LabelArgs {
     #[arg(long)]
     no_flip: bool,
     /// Run the depth model and the semantic prior one after the other, each with every core
-    /// (default with --jobs 1: at the same time, each with half of the cores; same masks).
+    /// (default with --jobs 1 and --no-flip: at the same time, each with half of the cores;
+    /// same masks).
     #[arg(long)]
     sequential_models: bool,
 }

@@ -61,9 +61,9 @@ pub struct LabellerConfig {
     /// Average the semantic prior with its run on the mirrored photo (test-time flip: +0.006
     /// mean IoU on hospital, at twice the segmenter's cost).
     pub semantic_flip: bool,
-    /// Run the depth model and the semantic prior at the same time on two threads (each session
-    /// then gets half the intra-op threads when `threads` is 0); results are identical to the
-    /// sequential order, only the wall-clock time differs.
+    /// Run the depth model and the semantic prior at the same time on two threads when there is
+    /// no test-time flip (each session then gets half the intra-op threads when `threads` is 0);
+    /// results are identical to the sequential order, only the wall-clock time differs.
     pub concurrent_models: bool,
 }
 
@@ -147,8 +147,8 @@ impl Labeller {
     /// Loads the configured models from `models_dir`. A configured model that is missing is
     /// an error; use [`Labeller::from_models_dir_lenient`] to degrade instead.
     pub fn from_models_dir(models_dir: &Path, config: LabellerConfig) -> Result<Self, LabelError> {
-        let both = config.concurrent_models && config.depth.is_some() && config.semantic_prior.is_some();
-        let threads = match (config.threads, both) {
+        let concurrent = Self::runs_concurrently(&config);
+        let threads = match (config.threads, concurrent) {
             (0, true) => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
             (t, _) => t,
         };
@@ -177,6 +177,13 @@ impl Labeller {
             }
         }
         Ok((Self::from_models_dir(models_dir, config)?, notes))
+    }
+
+    /// Whether depth and the semantic prior run side by side: configured, both present, and no
+    /// test-time flip (with the flip the prior does twice the depth model's work, and side by
+    /// side measured slower than in turn: interleaved A/B on a 640×480 frame, 2 cores).
+    fn runs_concurrently(config: &LabellerConfig) -> bool {
+        config.concurrent_models && !config.semantic_flip && config.depth.is_some() && config.semantic_prior.is_some()
     }
 
     /// The configuration.
@@ -236,7 +243,7 @@ impl Labeller {
             Ok((prob, ms(t0), m.handle().name().to_string()))
         };
         let (depth_out, sem_out) = match (depth_model, sem_model) {
-            (Some(dm), Some(sm)) if self.config.concurrent_models => std::thread::scope(|s| {
+            (Some(dm), Some(sm)) if Self::runs_concurrently(&self.config) => std::thread::scope(|s| {
                 let job = s.spawn(|| run_depth(dm));
                 let sem = run_sem(sm);
                 let depth = job.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
@@ -402,6 +409,7 @@ mod tests {
                 depth: Some("depth_fx".into()),
                 semantic_prior: Some("prior_fx".into()),
                 concurrent_models: concurrent,
+                semantic_flip: false,
                 ..Default::default()
             };
             let mut l = Labeller::from_models_dir(dir.path(), cfg).unwrap();
