@@ -215,24 +215,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
             size: a.size,
             aug: Augment::TRAIN,
         };
-        let tc = TrainConfig {
-            epochs: a.epochs,
-            batch: a.batch,
-            lr: a.lr,
-            weight_decay: a.wd,
-            momentum: 0.9,
-            seed: a.seed,
-            patience: a.patience,
-            checkpoint_dir: ckpt.clone(),
-            arch: "segformer-b0".into(),
-            stop_after: a.stop_after,
-        };
-        let bar = ProgressBar::new((a.epochs * train.len().div_ceil(a.batch)) as u64);
-        bar.set_style(
-            ProgressStyle::with_template("{bar:30} {pos}/{len} batches {elapsed}<{eta} {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar()),
-        );
-        run_training(&task, &p, &tc, a.resume)?;
+        run_training(&task, &p, &train_config(&a, &ckpt, "segformer-b0"), a.resume)?;
     }
     trainer::load_weights(&p, &ckpt.join("best.safetensors"))
         .context("loading the best checkpoint")?;
