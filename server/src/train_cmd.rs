@@ -298,8 +298,11 @@ fn run_training(
     if s.stopped_early {
         eprintln!("early stop (patience {})", tc.patience);
     }
-    if let Some((b, e)) = s.best {
-        eprintln!("best epoch {} (val IoU {b:.4})", e + 1);
+    match s.best {
+        // Without a validation set the trainer ranks epochs by (negated) training loss.
+        Some((_, e)) if task.val_len() == 0 => eprintln!("best epoch {} (lowest training loss; no validation set)", e + 1),
+        Some((b, e)) => eprintln!("best epoch {} (val IoU {b:.4})", e + 1),
+        None => {}
     }
     Ok(())
 }
