@@ -280,26 +280,14 @@ impl Ex<'_> {
             ],
         ))
     }
-    fn conv(
-        &mut self,
-        x: &str,
-        w: &str,
-        b: Option<&str>,
-        k: usize,
-        stride: usize,
-        pad: usize,
-        group: usize,
-    ) -> Result<String> {
-        let wn = self.init(w)?;
-        let mut ins = vec![x.to_string(), wn];
-        if let Some(b) = b {
-            ins.push(self.init(b)?);
-        }
-        let refs: Vec<&str> = ins.iter().map(String::as_str).collect();
+    /// A square `k×k` convolution with weights `prefix.weight` and bias `prefix.bias`.
+    fn conv(&mut self, x: &str, prefix: &str, k: usize, stride: usize, pad: usize, group: usize) -> Result<String> {
+        let wn = self.init(&format!("{prefix}.weight"))?;
+        let bn = self.init(&format!("{prefix}.bias"))?;
         let (k, s, p) = (k as i64, stride as i64, pad as i64);
         Ok(self.g.op(
             "Conv",
-            &refs,
+            &[x, &wn, &bn],
             vec![
                 ("kernel_shape", Attr::Ints(vec![k, k])),
                 ("strides", Attr::Ints(vec![s, s])),
@@ -492,15 +480,7 @@ pub fn export_segformer(
         let c = cfg.hidden_sizes[i];
         let (k, s) = (cfg.patch_sizes[i], cfg.strides[i]);
         let pe = format!("segformer.encoder.patch_embeddings.{i}");
-        let y = e.conv(
-            &x,
-            &format!("{pe}.proj.weight"),
-            Some(&format!("{pe}.proj.bias")),
-            k,
-            s,
-            k / 2,
-            1,
-        )?;
+        let y = e.conv(&x, &format!("{pe}.proj"), k, s, k / 2, 1)?;
         hh = (hh + 2 * (k / 2) - k) / s + 1;
         ww = (ww + 2 * (k / 2) - k) / s + 1;
         let n = (hh * ww) as i64;
@@ -517,15 +497,7 @@ pub fn export_segformer(
             let (kv, nk) = if sr > 1 {
                 let m = e.transpose(&xn, &[0, 2, 1]);
                 let m = e.reshape(&m, &[0, c as i64, hh as i64, ww as i64]);
-                let m = e.conv(
-                    &m,
-                    &format!("{b}.attention.self.sr.weight"),
-                    Some(&format!("{b}.attention.self.sr.bias")),
-                    sr,
-                    sr,
-                    0,
-                    1,
-                )?;
+                let m = e.conv(&m, &format!("{b}.attention.self.sr"), sr, sr, 0, 1)?;
                 let nk = ((hh / sr) * (ww / sr)) as i64;
                 let m = e.reshape(&m, &[0, c as i64, nk]);
                 let m = e.transpose(&m, &[0, 2, 1]);
@@ -565,15 +537,7 @@ pub fn export_segformer(
                 &format!("{b}.mlp.dense1.bias"),
             )?;
             let m = e.reshape(&m, &[0, hid as i64, hh as i64, ww as i64]);
-            let m = e.conv(
-                &m,
-                &format!("{b}.mlp.dwconv.dwconv.weight"),
-                Some(&format!("{b}.mlp.dwconv.dwconv.bias")),
-                3,
-                1,
-                1,
-                hid,
-            )?;
+            let m = e.conv(&m, &format!("{b}.mlp.dwconv.dwconv"), 3, 1, 1, hid)?;
             // Exact (erf) GELU, the opset-20 operator.
             let m = e
                 .g
