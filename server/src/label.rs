@@ -324,16 +324,6 @@ fn nearest_indices(dst: usize, src: usize) -> Vec<usize> {
     (0..dst).map(|d| (((d as f32 + 0.5) * src as f32 / dst as f32) as usize).min(src - 1)).collect()
 }
 
-/// Nearest-neighbour resize of a mask.
-pub fn resize_mask_nearest(m: &Mask, w: usize, h: usize) -> Mask {
-    if m.width() == w && m.height() == h {
-        return m.clone();
-    }
-    let (xs, ys) = (nearest_indices(w, m.width()), nearest_indices(h, m.height()));
-    let data = ys.iter().flat_map(|&sy| xs.iter().map(move |&sx| (sx, sy))).map(|(sx, sy)| m.get(sx, sy)).collect();
-    Mask::from_raw(w, h, data).unwrap_or_else(|_| Mask::new(w, h))
-}
-
 /// Nearest-neighbour resize of a depth map (keeps holes as holes, never blends across edges).
 pub fn resize_depth_nearest(d: &DepthMap, w: usize, h: usize) -> DepthMap {
     if d.width() == w && d.height() == h {
@@ -425,8 +415,8 @@ mod tests {
 
     #[test]
     fn nearest_resizes_keep_values() {
-        let m = Mask::from_raw(2, 1, vec![true, false]).unwrap();
-        let r = resize_mask_nearest(&m, 4, 2);
-        assert_eq!(r.as_slice(), &[true, true, false, false, true, true, false, false]);
+        let d = DepthMap::from_raw(2, 1, vec![1.0, 2.0], freespace_core::image::DepthScale::Metric).unwrap();
+        let r = resize_depth_nearest(&d, 4, 2);
+        assert_eq!(r.as_slice(), &[1.0, 1.0, 2.0, 2.0, 1.0, 1.0, 2.0, 2.0]);
     }
 }
