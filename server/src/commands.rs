@@ -35,11 +35,14 @@ pub struct LabelArgs {
     /// Sensor depth folder: 16-bit PNG in millimetres, `<stem>.png`, aligned with the photos.
     #[arg(long)]
     depth_dir: Option<PathBuf>,
-    /// Depth model folder name in the models directory ("none" for RGB-only).
-    #[arg(long, default_value = "pydnet_indoor")]
-    depth_model: String,
-    /// Semantic-prior model folder name ("none" to run without one).
-    #[arg(long, default_value = "deeplabv3_ade20k")]
+    /// Depth model folder name in the models directory ("none" for RGB-only). Default:
+    /// `pydnet_indoor_int8` with a semantic prior, the float `pydnet_indoor` without one
+    /// (int8 depth costs the no-prior mode 0.07 mean IoU).
+    #[arg(long)]
+    depth_model: Option<String>,
+    /// Semantic-prior model folder name ("none" to run without one; `deeplabv3_ade20k` for the
+    /// float model).
+    #[arg(long, default_value = freespace_server::label::DEFAULT_SEMANTIC_PRIOR)]
     semantic_prior: String,
     /// Features model folder name (default: none for the default mode, vit_s14 otherwise).
     #[arg(long)]
@@ -106,7 +109,11 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         (None, _) => Some("vit_s14".to_string()),
     };
     let config = LabellerConfig {
-        depth: if a.depth_dir.is_some() { None } else { none_or(&a.depth_model) },
+        depth: match (&a.depth_dir, &a.depth_model) {
+            (Some(_), _) => None,
+            (None, Some(m)) => none_or(m),
+            (None, None) => Some(freespace_server::label::default_depth(none_or(&a.semantic_prior).is_some()).to_string()),
+        },
         semantic_prior: none_or(&a.semantic_prior),
         features,
         work_long_side: a.work_size,

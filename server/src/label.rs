@@ -38,14 +38,52 @@ pub enum LabelError {
     /// A model folder named in the configuration does not exist.
     #[error("model folder {0} does not exist; run scripts/setup.sh or pass --models DIR")]
     MissingModel(PathBuf),
+    /// The int8 twin of a model is missing but the float model is there.
+    #[error(
+        "int8 model folder {int8} does not exist (its float model {float} does): run `freespace models import` \
+         (scripts/setup.sh does) or `freespace models quantize {name}`, or name the float model instead"
+    )]
+    MissingInt8 {
+        /// The int8 folder.
+        int8: PathBuf,
+        /// The float folder next to it.
+        float: PathBuf,
+        /// The float folder's name.
+        name: String,
+    },
+}
+
+/// The default depth model folder: PyDNet++ in int8 (same hospital IoU as float, 2.2× faster).
+pub const DEFAULT_DEPTH: &str = "pydnet_indoor_int8";
+/// The default semantic-prior folder: DeepLabV3-MobileNetV2 ADE20K in int8.
+pub const DEFAULT_SEMANTIC_PRIOR: &str = "deeplabv3_ade20k_int8";
+
+/// The depth model used without a semantic prior: float PyDNet++. There geometry alone finds
+/// the floor, and int8 depth cost 0.07 mean IoU on hospital (0.659 → 0.579); with the prior the
+/// int8 model scores the same as float (0.839 vs 0.838).
+pub const DEFAULT_DEPTH_WITHOUT_PRIOR: &str = "pydnet_indoor";
+
+/// The default depth model folder for a labeller with (`true`) or without a semantic prior.
+pub fn default_depth(with_semantic_prior: bool) -> &'static str {
+    if with_semantic_prior {
+        DEFAULT_DEPTH
+    } else {
+        DEFAULT_DEPTH_WITHOUT_PRIOR
+    }
+}
+
+/// The float model an `_int8` folder name was quantised from, when that one exists.
+fn float_twin(models_dir: &Path, name: &str) -> Option<String> {
+    let base = name.strip_suffix("_int8")?;
+    models_dir.join(base).is_dir().then(|| base.to_string())
 }
 
 /// Which models the labeller uses (folder names inside the models directory; `None` = off).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LabellerConfig {
-    /// Depth model folder (default `pydnet_indoor`).
+    /// Depth model folder (default `pydnet_indoor_int8`, PyDNet++ quantised by `models import`).
     pub depth: Option<String>,
-    /// Semantic-prior model folder (default `deeplabv3_ade20k`).
+    /// Semantic-prior model folder (default `deeplabv3_ade20k_int8`).
     pub semantic_prior: Option<String>,
     /// Features model folder (default none: the default mode does not need them; the paper and
     /// Tsutsui modes use `vit_s14` when present).
@@ -70,8 +108,8 @@ pub struct LabellerConfig {
 impl Default for LabellerConfig {
     fn default() -> Self {
         Self {
-            depth: Some("pydnet_indoor".into()),
-            semantic_prior: Some("deeplabv3_ade20k".into()),
+            depth: Some(DEFAULT_DEPTH.into()),
+            semantic_prior: Some(DEFAULT_SEMANTIC_PRIOR.into()),
             features: None,
             work_long_side: 512,
             hfov_deg: Intrinsics::DEFAULT_HFOV_DEG,
@@ -136,6 +174,8 @@ fn open_dir(models_dir: &Path, name: &Option<String>) -> Result<Option<PathBuf>,
             let p = models_dir.join(n);
             if p.is_dir() {
                 Ok(Some(p))
+            } else if let Some(float) = float_twin(models_dir, n) {
+                Err(LabelError::MissingInt8 { int8: p, float: models_dir.join(&float), name: float })
             } else {
                 Err(LabelError::MissingModel(p))
             }
@@ -170,11 +210,31 @@ impl Labeller {
             ("features", &mut config.features),
         ] {
             if let Some(n) = slot.clone() {
-                if !models_dir.join(&n).is_dir() {
+                if models_dir.join(&n).is_dir() {
+                    continue;
+                }
+                if let Some(float) = float_twin(models_dir, &n) {
+                    notes.push(format!(
+                        "{role} model '{n}' not found in {}: using its float model '{float}' (`freespace models import` writes the faster int8 one)",
+                        models_dir.display()
+                    ));
+                    *slot = Some(float);
+                } else {
                     notes.push(format!("{role} model '{n}' not found in {}: running without it", models_dir.display()));
                     *slot = None;
                 }
             }
+        }
+        // Without a prior the default int8 depth gives way to the float model (see
+        // `DEFAULT_DEPTH_WITHOUT_PRIOR`).
+        if config.semantic_prior.is_none()
+            && config.depth.as_deref() == Some(DEFAULT_DEPTH)
+            && models_dir.join(DEFAULT_DEPTH_WITHOUT_PRIOR).is_dir()
+        {
+            notes.push(format!(
+                "no semantic prior: depth from the float model '{DEFAULT_DEPTH_WITHOUT_PRIOR}' (int8 depth is less accurate without a prior)"
+            ));
+            config.depth = Some(DEFAULT_DEPTH_WITHOUT_PRIOR.into());
         }
         Ok((Self::from_models_dir(models_dir, config)?, notes))
     }
@@ -411,6 +471,56 @@ mod tests {
         assert_eq!(outs[0].models, outs[1].models);
         assert_eq!(outs[0].mask, outs[1].mask);
         assert_eq!(outs[0].depth.as_ref().map(|d| d.as_slice().to_vec()), outs[1].depth.as_ref().map(|d| d.as_slice().to_vec()));
+    }
+
+    const FX_SIZE: &str = "size = { policy = \"multiple_of\", multiple = 4, long_side = 64 }";
+
+    fn write_depth_fixture(dir: &Path) {
+        std::fs::create_dir_all(dir).unwrap();
+        crate::onnx::fixtures::depth("image", "depth", 2.0, 0.5).save(&dir.join("model.onnx")).unwrap();
+        std::fs::write(
+            dir.join("manifest.toml"),
+            format!("role = \"depth\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n{FX_SIZE}\n[depth]\noutput = \"depth\"\nkind = \"depth\"\n"),
+        )
+        .unwrap();
+    }
+
+    fn write_prior_fixture(dir: &Path) {
+        std::fs::create_dir_all(dir).unwrap();
+        crate::onnx::fixtures::segmenter("image", "logits", 4, &[1.0, -1.0], &[0.0, 0.3], false).save(&dir.join("model.onnx")).unwrap();
+        std::fs::write(
+            dir.join("manifest.toml"),
+            format!("role = \"semantic_prior\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n{FX_SIZE}\n[semantic_prior]\noutput = \"logits\"\nfloor_classes = [1]\nactivation = \"softmax\"\n"),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn int8_defaults_fall_back_to_their_float_models() {
+        if !crate::runtime::available_or_skip("int8_defaults_fall_back_to_their_float_models") {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_depth_fixture(&dir.path().join("pydnet_indoor"));
+        write_prior_fixture(&dir.path().join("deeplabv3_ade20k"));
+        // Strict: the missing int8 folder is named, with the command that writes it.
+        let err = Labeller::from_models_dir(dir.path(), LabellerConfig::default()).unwrap_err();
+        assert!(matches!(&err, LabelError::MissingInt8 { name, .. } if name == "pydnet_indoor"), "{err}");
+        assert!(err.to_string().contains("freespace models quantize pydnet_indoor"), "{err}");
+        // Lenient: the float models stand in, with a note each.
+        let (mut l, notes) = Labeller::from_models_dir_lenient(dir.path(), LabellerConfig::default()).unwrap();
+        assert_eq!(notes.iter().filter(|n| n.contains("using its float model")).count(), 2, "{notes:?}");
+        assert_eq!(l.config().depth.as_deref(), Some("pydnet_indoor"));
+        assert_eq!(l.config().semantic_prior.as_deref(), Some("deeplabv3_ade20k"));
+        let s = render(&SceneParams { width: 64, height: 48, seed: 2, ..Default::default() });
+        assert_eq!(l.label(&s.rgb, None).unwrap().models, vec!["pydnet_indoor".to_string(), "deeplabv3_ade20k".to_string()]);
+        // Without a semantic prior the default depth is the float model even when int8 exists.
+        write_depth_fixture(&dir.path().join(DEFAULT_DEPTH));
+        let cfg = LabellerConfig { semantic_prior: None, ..Default::default() };
+        let (l, notes) = Labeller::from_models_dir_lenient(dir.path(), cfg).unwrap();
+        assert_eq!(l.config().depth.as_deref(), Some(DEFAULT_DEPTH_WITHOUT_PRIOR), "{notes:?}");
+        assert!(notes.iter().any(|n| n.contains("no semantic prior")), "{notes:?}");
+        assert_eq!((default_depth(true), default_depth(false)), (DEFAULT_DEPTH, DEFAULT_DEPTH_WITHOUT_PRIOR));
     }
 
     #[test]

@@ -103,6 +103,28 @@ enum ModelsCommand {
         #[arg(long)]
         models: Option<PathBuf>,
     },
+    /// Quantise a model folder to int8 (QDQ: per-channel int8 weights, uint8 activations
+    /// calibrated on photos or on procedural scenes) into another folder; about 2× faster on
+    /// CPUs with VNNI.
+    Quantize {
+        /// Model folder name in the models directory (e.g. deeplabv3_ade20k_fp32).
+        name: String,
+        /// Output folder name (default: NAME with `_fp32` replaced by, or else followed by, `_int8`).
+        #[arg(long)]
+        out: Option<String>,
+        /// Calibration photos (files or folders); default: procedural indoor scenes.
+        #[arg(long, num_args = 1..)]
+        calibration: Vec<PathBuf>,
+        /// Only the photos whose stems this file lists (one per line, e.g. a train split).
+        #[arg(long)]
+        list: Option<PathBuf>,
+        /// At most this many calibration images (the first ones, sorted by file name).
+        #[arg(long, default_value_t = 16)]
+        max_images: usize,
+        /// Models directory (default: $FREESPACE_MODELS, else <repo>/models).
+        #[arg(long)]
+        models: Option<PathBuf>,
+    },
     /// Download an ONNX export from the Hugging Face hub into the models directory, with its
     /// manifest: depth_anything_v2_small, dpt_large, segformer_b0_ade (semantic prior),
     /// segformer_b0_ade_segmenter (see src/hub.rs).
@@ -312,6 +334,58 @@ fn import(from: &Path, models_dir: &Path) -> Result<()> {
     Ok(())
 }
 
+fn quantize(
+    models_dir: &Path,
+    name: &str,
+    out: Option<&str>,
+    calibration: &[PathBuf],
+    list: Option<&Path>,
+    max_images: usize,
+) -> Result<()> {
+    use freespace_server::models::quantize;
+    let src = models_dir.join(name);
+    if !src.is_dir() {
+        bail!("no model folder {}; `freespace models import` or `download` first", src.display());
+    }
+    let out = out.map(str::to_string).unwrap_or_else(|| match name.strip_suffix("_fp32") {
+        Some(base) => format!("{base}_int8"),
+        None => format!("{name}_int8"),
+    });
+    let (images, what) = if calibration.is_empty() {
+        (quantize::procedural_scenes(max_images), "procedural indoor scenes".to_string())
+    } else {
+        let mut files = freespace_server::batch::collect_images(calibration)?;
+        if let Some(l) = list {
+            let text = std::fs::read_to_string(l).with_context(|| format!("reading {}", l.display()))?;
+            let stems: std::collections::HashSet<&str> = text.lines().map(str::trim).filter(|s| !s.is_empty()).collect();
+            files.retain(|f| f.file_stem().and_then(|s| s.to_str()).is_some_and(|s| stems.contains(s)));
+        }
+        files.sort();
+        files.truncate(max_images);
+        let mut images = Vec::with_capacity(files.len());
+        for f in &files {
+            images.push(freespace_server::eval::read_rgb(f)?);
+        }
+        let from = calibration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ");
+        (images, format!("photos from {from}"))
+    };
+    if images.is_empty() {
+        bail!("no calibration images found (give --calibration photos, or leave it out for procedural scenes)");
+    }
+    let t = std::time::Instant::now();
+    let stats = quantize::quantize_folder(&src, &models_dir.join(&out), &out, &images, &what)?;
+    println!(
+        "{out}: {} Conv with int8 weights, {} other int8 ops, {} quantised activations ({} Relu/Clip folded); calibrated on {} {what} in {:.1} s",
+        stats.convs,
+        stats.other_ops,
+        stats.activations,
+        stats.folded_activations,
+        stats.images,
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
 fn parse_size(s: &str) -> Result<(usize, usize)> {
     let (w, h) = s
         .split_once('x')
@@ -490,6 +564,21 @@ fn main() -> Result<()> {
             ModelsCommand::Import { from, models } => {
                 import(&from, &models.unwrap_or_else(models::default_models_dir))
             }
+            ModelsCommand::Quantize {
+                name,
+                out,
+                calibration,
+                list,
+                max_images,
+                models,
+            } => quantize(
+                &models.unwrap_or_else(models::default_models_dir),
+                &name,
+                out.as_deref(),
+                &calibration,
+                list.as_deref(),
+                max_images,
+            ),
             ModelsCommand::Download {
                 name,
                 models,

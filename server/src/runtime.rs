@@ -255,6 +255,25 @@ pub fn session_from_bytes(bytes: &[u8], config: &SessionConfig) -> Result<Sessio
         .map_err(|e| session_err(what)(e.to_string()))
 }
 
+/// Writes the graph ONNX Runtime makes of `bytes` with its basic (level-1) optimisations —
+/// constant folding, `Conv` + `BatchNormalization`/`Mul`/`Add` fusion, identity removal — to
+/// `out`. Level 1 uses only standard ONNX operators, so the file is portable (input of
+/// [`crate::models::quantize`]).
+pub fn write_basic_optimized(bytes: &[u8], out: &Path) -> Result<(), RuntimeError> {
+    let what = out.display().to_string();
+    let err = session_err(&what);
+    let config = SessionConfig {
+        intra_threads: 1,
+        optimize: false,
+    };
+    let b = builder(&config, &what)?;
+    let mut b = b
+        .with_optimized_model_path(out)
+        .map_err(|e| err(e.to_string()))?;
+    b.commit_from_memory(bytes).map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
 /// For tests that need ONNX Runtime: `true` when it loads; otherwise prints why the test is
 /// skipped and returns `false`, or panics when `FREESPACE_REQUIRE_ORT=1` (CI, after set-up).
 pub fn available_or_skip(test: &str) -> bool {

@@ -27,8 +27,9 @@ pub struct SelfTrainArgs {
     /// Semantic-prior model for the first pass ("none": depth + features only).
     #[arg(long, default_value = "none")]
     semantic_prior: String,
-    /// Depth model for the first pass ("none" for RGB-only).
-    #[arg(long, default_value = "pydnet_indoor")]
+    /// Depth model for the first pass ("none" for RGB-only; default the float PyDNet++, the
+    /// labeller's choice without a semantic prior).
+    #[arg(long, default_value = freespace_server::label::DEFAULT_DEPTH_WITHOUT_PRIOR)]
     depth_model: String,
     /// Features model the head is trained on (a `cnn_map` model folder).
     #[arg(long, default_value = "efficientnet_lite0")]

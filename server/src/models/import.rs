@@ -12,6 +12,10 @@
 //!   one-channel probability is resampled to the image (151 × 513² logits were ~40 M values to
 //!   compute, copy and soft-max per photo).
 //!
+//! The default labeller's two models, PyDNet++ and DeepLabV3, are then quantised to int8 into
+//! `<folder>_int8` ([`super::quantize`], calibrated on [`CALIBRATION_SCENES`] procedural
+//! scenes): about 2.2× faster, same mean IoU on hospital (README, "int8").
+//!
 //! A destination that is newer than its source and already has the edits is left alone, so a
 //! second import is quick.
 
@@ -20,6 +24,7 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use super::manifest::{presets, ManifestError};
+use super::quantize::{procedural_scenes, quantize_folder, QuantizeError, QuantizeFolderError};
 use super::rewrite::{fold_space_to_batch_convs, strip_output_resize};
 use crate::onnx::{OnnxError, OnnxModel};
 
@@ -45,6 +50,14 @@ pub enum ImportError {
     /// Writing a manifest failed.
     #[error(transparent)]
     Manifest(#[from] ManifestError),
+    /// Quantising a model to int8 failed.
+    #[error("quantising {folder} to int8: {source}")]
+    Quantize {
+        /// The model folder.
+        folder: String,
+        /// What went wrong.
+        source: QuantizeFolderError,
+    },
     /// None of the expected files is in the source folder.
     #[error("none of the expected models ({}) are in {}", .expected.join(", "), .from.display())]
     NothingFound {
@@ -81,6 +94,51 @@ pub fn apply_edits(folder: &str, m: &mut OnnxModel) -> Result<Vec<String>, OnnxE
         }
     }
     Ok(done)
+}
+
+/// Model folders that get an `<folder>_int8` twin (the default labeller's models).
+pub const QUANTIZED: [&str; 2] = ["pydnet_indoor", "deeplabv3_ade20k"];
+
+/// Procedural scenes the int8 twins are calibrated on (seeds `0..16`).
+pub const CALIBRATION_SCENES: usize = 16;
+
+/// The int8 twin's folder name of model folder `folder`.
+pub fn int8_name(folder: &str) -> String {
+    format!("{folder}_int8")
+}
+
+/// Quantises `models_dir/folder` into its int8 twin unless the twin is newer than the float
+/// model; returns the lines to print.
+fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportError> {
+    let src = models_dir.join(folder);
+    let name = int8_name(folder);
+    let dst = models_dir.join(&name);
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let fresh = matches!(
+        (mtime(&dst.join("model.onnx")), mtime(&src.join("model.onnx"))),
+        (Some(d), Some(s)) if d >= s
+    ) && dst.join(super::MANIFEST_FILE).is_file();
+    if fresh {
+        return Ok(vec![format!("  {name}: {} (int8, up to date)", dst.display())]);
+    }
+    let scenes = procedural_scenes(CALIBRATION_SCENES);
+    match quantize_folder(&src, &dst, &name, &scenes, "procedural indoor scenes") {
+        Ok(st) => Ok(vec![format!(
+            "  {name}: {} (int8: {} Conv, {} other ops, {} activations; calibrated on {} procedural scenes)",
+            dst.display(),
+            st.convs,
+            st.other_ops,
+            st.activations,
+            st.images
+        )]),
+        Err(QuantizeFolderError::Quantize(QuantizeError::NothingToQuantize)) => {
+            Ok(vec![format!("  {name}: not written ({folder} has no convolution to quantise)")])
+        }
+        Err(source) => Err(ImportError::Quantize {
+            folder: folder.to_string(),
+            source,
+        }),
+    }
 }
 
 /// `true` when `dst` exists, is at least as new as `src` and already has every edit.
@@ -141,6 +199,9 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
             dst.display(),
             manifest.role.as_str()
         ));
+        if QUANTIZED.contains(&folder) {
+            lines.extend(quantize_twin(models_dir, folder)?);
+        }
         if folder == "deeplabv3_ade20k" {
             let fdir = models_dir.join("deeplabv3_ade20k_features");
             presets::deeplab_features("../deeplabv3_ade20k/model.onnx").save(&fdir)?;

@@ -14,6 +14,7 @@
 pub mod import;
 pub mod manifest;
 pub mod preprocess;
+pub mod quantize;
 pub mod rewrite;
 
 use std::path::{Path, PathBuf};
@@ -1119,3 +1120,6 @@ mod tests;
 
 #[cfg(test)]
 mod rewrite_tests;
+
+#[cfg(test)]
+mod quantize_tests;

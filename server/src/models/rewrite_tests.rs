@@ -186,8 +186,13 @@ fn import_reports_missing_files_and_is_idempotent() {
     );
     let m = OnnxModel::load(&models.join("deeplabv3_ade20k/model.onnx")).expect("load");
     assert!(m.graph().node.iter().all(|n| n.op_type != "Resize"));
+    // The default labeller's int8 twin is written next to it, then left alone.
+    assert!(lines.iter().any(|l| l.contains("deeplabv3_ade20k_int8") && l.contains("calibrated on 16 procedural scenes")), "{lines:?}");
+    let q = OnnxModel::load(&models.join("deeplabv3_ade20k_int8/model.onnx")).expect("int8");
+    assert!(q.graph().node.iter().any(|n| n.op_type == "QuantizeLinear"));
     let again = import_shared(&from, &models).expect("import again");
     assert!(!again.iter().any(|l| l.contains("logits now")), "{again:?}");
+    assert!(again.iter().any(|l| l.contains("deeplabv3_ade20k_int8") && l.contains("up to date")), "{again:?}");
     let man = Manifest::load(&models.join("deeplabv3_ade20k")).expect("manifest");
     assert_eq!(
         man.semantic_prior.map(|s| s.grid),
@@ -240,9 +245,19 @@ fn shared_deeplab_import_keeps_floor_iou() {
     man.save(&tmp.path().join("new")).expect("manifest");
     man.file = src.clone();
     man.save(&tmp.path().join("old")).expect("manifest");
+    // The int8 twin `models import` writes (calibrated on procedural scenes, no photos).
+    quantize::quantize_folder(
+        &tmp.path().join("new"),
+        &tmp.path().join("int8"),
+        "int8",
+        &quantize::procedural_scenes(import::CALIBRATION_SCENES),
+        "procedural indoor scenes",
+    )
+    .expect("quantize");
     let sc = SessionConfig::with_threads(2);
     let mut old = SemanticPriorModel::open(&tmp.path().join("old"), &sc).expect("old");
     let mut new = SemanticPriorModel::open(&tmp.path().join("new"), &sc).expect("new");
+    let mut int8 = SemanticPriorModel::open(&tmp.path().join("int8"), &sc).expect("int8");
     let mut stems: Vec<PathBuf> = std::fs::read_dir(data.join("images"))
         .expect("dir")
         .filter_map(|e| e.ok())
@@ -254,8 +269,8 @@ fn shared_deeplab_import_keeps_floor_iou() {
     } else {
         8
     };
-    let (mut sum_old, mut sum_new, mut count, mut max_diff) = (0.0, 0.0, 0usize, 0.0f32);
-    let (mut t_old, mut t_new) = (0.0, 0.0);
+    let (mut sum_old, mut sum_new, mut sum_int8, mut count, mut max_diff) = (0.0, 0.0, 0.0, 0usize, 0.0f32);
+    let (mut t_old, mut t_new, mut t_int8) = (0.0, 0.0, 0.0);
     for p in stems.iter().take(n) {
         let (Some(img), Some(gt)) = (
             load_png(p),
@@ -276,6 +291,8 @@ fn shared_deeplab_import_keeps_floor_iou() {
         t_old += old.handle().timing().inference_ms + old.handle().timing().postprocess_ms;
         let b = new.predict_classes(&work, &[4]).expect("new");
         t_new += new.handle().timing().inference_ms + new.handle().timing().postprocess_ms;
+        let c = int8.predict_classes(&work, &[4]).expect("int8");
+        t_int8 += int8.handle().timing().inference_ms + int8.handle().timing().postprocess_ms;
         let iou = |prob: &[f32]| {
             let (mut i, mut u) = (0usize, 0usize);
             for (k, px) in gt.as_raw().chunks_exact(3).enumerate() {
@@ -291,18 +308,22 @@ fn shared_deeplab_import_keeps_floor_iou() {
         };
         sum_old += iou(&a.probability);
         sum_new += iou(&b.probability);
+        sum_int8 += iou(&c.probability);
         for (x, y) in a.probability.iter().zip(&b.probability) {
             max_diff = max_diff.max((x - y).abs());
         }
         count += 1;
     }
-    let (mo, mn) = (sum_old / count.max(1) as f64, sum_new / count.max(1) as f64);
+    let per = |v: f64| v / count.max(1) as f64;
+    let (mo, mn, mi) = (per(sum_old), per(sum_new), per(sum_int8));
     eprintln!(
-        "floor IoU (P(floor) > 0.5, {count} photos at 512 px): original {mo:.4}, imported {mn:.4}; \
-         max |dP| {max_diff:.3}; model + prior {:.0} ms vs {:.0} ms per photo",
-        t_old / count.max(1) as f64,
-        t_new / count.max(1) as f64
+        "floor IoU (P(floor) > 0.5, {count} photos at 512 px): original {mo:.4}, imported {mn:.4}, \
+         int8 {mi:.4}; max |dP| {max_diff:.3}; model + prior {:.0} / {:.0} / {:.0} ms per photo",
+        per(t_old),
+        per(t_new),
+        per(t_int8)
     );
     assert!(count >= 4);
     assert!((mo - mn).abs() < 0.01, "IoU {mo:.4} -> {mn:.4}");
+    assert!((mn - mi).abs() < 0.02, "int8 IoU {mi:.4} vs float {mn:.4}");
 }
