@@ -192,7 +192,8 @@ impl Labeller {
             (0, true) => std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1)),
             (t, _) => t,
         };
-        let sc = SessionConfig::with_threads(threads);
+        // The models take turns on the same cores: no spin-waiting (see `SessionConfig::spinning`).
+        let sc = SessionConfig { spinning: false, ..SessionConfig::with_threads(threads) };
         let depth = open_dir(models_dir, &config.depth)?.map(|p| DepthModel::open(&p, &sc)).transpose()?;
         let semantic =
             open_dir(models_dir, &config.semantic_prior)?.map(|p| SemanticPriorModel::open(&p, &sc)).transpose()?;

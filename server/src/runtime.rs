@@ -75,6 +75,11 @@ pub struct SessionConfig {
     pub intra_threads: usize,
     /// Full graph optimisation (`true`, the default) or basic only.
     pub optimize: bool,
+    /// Let idle intra-op threads spin-wait for work (ONNX Runtime's default, `true`). Off where
+    /// several sessions take turns on the same cores, as in the labeller: there the spinning
+    /// threads of the session that just finished slow the next one down (int8 DeepLab after
+    /// PyDNet++ on 2 cores: 72–79 ms with spinning, 52–54 ms without, 51 ms alone).
+    pub spinning: bool,
 }
 
 impl Default for SessionConfig {
@@ -82,6 +87,7 @@ impl Default for SessionConfig {
         Self {
             intra_threads: 0,
             optimize: true,
+            spinning: true,
         }
     }
 }
@@ -233,6 +239,9 @@ fn builder(
     let b = b
         .with_intra_threads(config.intra_threads)
         .map_err(|e| err(e.to_string()))?;
+    let b = b
+        .with_intra_op_spinning(config.spinning)
+        .map_err(|e| err(e.to_string()))?;
     Ok(b)
 }
 
@@ -265,6 +274,7 @@ pub fn write_basic_optimized(bytes: &[u8], out: &Path) -> Result<(), RuntimeErro
     let config = SessionConfig {
         intra_threads: 1,
         optimize: false,
+        spinning: true,
     };
     let b = builder(&config, &what)?;
     let mut b = b

@@ -736,6 +736,24 @@ impl FeatureModel {
     }
 }
 
+/// `e^x` for `x ≤ 0` (soft-max terms after subtracting the maximum), branch-free so the
+/// soft-max loops vectorise: `2^n · p(r)` with `x = n ln 2 + r`, `|r| ≤ ln 2 / 2`, and `p` the
+/// degree-6 Taylor polynomial (relative error ≤ 5e-7, tested). Below −87 (where `e^x` is under
+/// 2⁻¹²⁵) it returns about 1e-38 instead of a subnormal or 0: nothing a sum of probabilities
+/// can tell apart.
+#[inline]
+fn exp_nonpositive(x: f32) -> f32 {
+    let x = x.clamp(-87.0, 0.0);
+    // Round to nearest by adding and removing 1.5·2²³ (no `round` call, which would not
+    // vectorise on baseline x86-64).
+    const SHIFT: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
+    // ln 2 split in two (Cody–Waite) so `r` keeps its low bits for large `n`.
+    let r = (x - n * 0.693_359_4) + n * 2.121_944_4e-4;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    f32::from_bits(((n as i32 + 127) as u32) << 23) * p
+}
+
 /// Probability of a class set and the arg-max margin (best in-set logit minus best other
 /// logit; the best in-set logit when every class is in the set) per logit cell, for `[K, h, w]`
 /// logits, restricted to the top-left `cw × ch` cells. Class-major passes keep memory access
@@ -762,6 +780,7 @@ fn class_set_planes(
         }
     }
     let has_out = set.iter().any(|&s| !s);
+    let max_all: Vec<f32> = max_in.iter().zip(&max_out).map(|(a, b)| a.max(*b)).collect();
     let mut num = vec![0.0f32; n];
     let mut den = vec![0.0f32; n];
     for j in 0..k {
@@ -770,12 +789,18 @@ fn class_set_planes(
             let o = y * cw;
             match act {
                 Activation::Softmax => {
-                    for x in 0..cw {
-                        let m = max_in[o + x].max(max_out[o + x]);
-                        let e = (src[x] - m).exp();
-                        den[o + x] += e;
-                        if set[j] {
-                            num[o + x] += e;
+                    let m = &max_all[o..o + cw];
+                    let d = &mut den[o..o + cw];
+                    if set[j] {
+                        let nu = &mut num[o..o + cw];
+                        for x in 0..cw {
+                            let e = exp_nonpositive(src[x] - m[x]);
+                            d[x] += e;
+                            nu[x] += e;
+                        }
+                    } else {
+                        for x in 0..cw {
+                            d[x] += exp_nonpositive(src[x] - m[x]);
                         }
                     }
                 }

@@ -1,7 +1,6 @@
 //! Image → input tensor (size policy, fit, normalisation) and output maps → image size.
 
 use freespace_core::image::RgbImage;
-use image::imageops::FilterType;
 
 use super::manifest::{ColorRange, Fit, InputSpec, SizePolicy};
 
@@ -81,21 +80,78 @@ fn affine(spec: &InputSpec) -> ([f32; 3], [f32; 3]) {
     (a, b)
 }
 
-/// Resizes an RGB image (bilinear/area filter). Returns the input unchanged at equal size.
+/// Resizes an RGB image with a triangle filter (bilinear when enlarging; when shrinking its
+/// support widens with the factor, so it averages like an area filter). The numbers are those
+/// of `image::imageops::resize(.., FilterType::Triangle)` bit for bit (tested), computed about
+/// 3× faster (512×384 → 768×576: 7 ms, not 22). Returns the input unchanged at equal size.
 pub fn resize_rgb(image: &RgbImage, w: usize, h: usize) -> RgbImage {
-    if image.width() == w && image.height() == h {
+    let (sw, sh) = (image.width(), image.height());
+    if sw == w && sh == h {
         return image.clone();
     }
-    let Some(buf) = image::RgbImage::from_raw(
-        image.width() as u32,
-        image.height() as u32,
-        image.as_raw().to_vec(),
-    ) else {
-        // RgbImage guarantees width*height*3 bytes, so this cannot happen; keep going with black.
+    if sw == 0 || sh == 0 || w == 0 || h == 0 {
         return RgbImage::new(w, h);
-    };
-    let out = image::imageops::resize(&buf, w as u32, h as u32, FilterType::Triangle);
-    RgbImage::from_raw(w, h, out.into_raw()).unwrap_or_else(|_| RgbImage::new(w, h))
+    }
+    let (ys, xs) = (triangle_taps(sh, h), triangle_taps(sw, w));
+    let src = image.as_raw();
+    // Vertical pass first, into float rows, as the `image` crate does.
+    let mut tmp = vec![0f32; sw * h * 3];
+    for (row, (top, ws)) in tmp.chunks_exact_mut(sw * 3).zip(&ys) {
+        for (k, &wt) in ws.iter().enumerate() {
+            let line = &src[(top + k) * sw * 3..(top + k + 1) * sw * 3];
+            for (t, &v) in row.iter_mut().zip(line) {
+                *t += v as f32 * wt;
+            }
+        }
+    }
+    let mut out = vec![0u8; w * h * 3];
+    for (orow, trow) in out.chunks_exact_mut(w * 3).zip(tmp.chunks_exact(sw * 3)) {
+        for (o, (left, ws)) in orow.chunks_exact_mut(3).zip(&xs) {
+            let mut t = [0f32; 3];
+            for (k, &wt) in ws.iter().enumerate() {
+                let p = &trow[(left + k) * 3..(left + k) * 3 + 3];
+                for c in 0..3 {
+                    t[c] += p[c] * wt;
+                }
+            }
+            for c in 0..3 {
+                o[c] = t[c].clamp(0.0, 255.0).round() as u8;
+            }
+        }
+    }
+    RgbImage::from_raw(w, h, out).unwrap_or_else(|_| RgbImage::new(w, h))
+}
+
+/// For each of `dst` output pixels along one axis: the first source pixel and the normalised
+/// triangle weights, computed with the `image` crate's `f32` arithmetic (same order, so the
+/// same bits).
+fn triangle_taps(src: usize, dst: usize) -> Vec<(usize, Vec<f32>)> {
+    let ratio = src as f32 / dst as f32;
+    let sratio = if ratio < 1.0 { 1.0 } else { ratio };
+    let support = sratio;
+    (0..dst)
+        .map(|o| {
+            let input = (o as f32 + 0.5) * ratio;
+            let left = ((input - support).floor() as i64).clamp(0, src as i64 - 1);
+            let right = ((input + support).ceil() as i64).clamp(left + 1, src as i64);
+            let centre = input - 0.5;
+            let mut ws: Vec<f32> = (left..right)
+                .map(|i| {
+                    let x = ((i as f32 - centre) / sratio).abs();
+                    if x < 1.0 {
+                        1.0 - x
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let sum: f32 = ws.iter().fold(0.0, |a, &b| a + b);
+            for v in ws.iter_mut() {
+                *v /= sum;
+            }
+            (left as usize, ws)
+        })
+        .collect()
 }
 
 /// The NCHW float tensor data for `image` under `spec` and `plan`.
@@ -200,6 +256,7 @@ pub fn plane_to_image(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::imageops::FilterType;
     use crate::models::manifest::Layout;
 
     fn spec(size: SizePolicy, fit: Fit, range: ColorRange) -> InputSpec {
@@ -212,6 +269,20 @@ mod tests {
             size,
             fit,
             pad: None,
+        }
+    }
+
+    #[test]
+    fn resize_matches_the_image_crate_bit_for_bit() {
+        let (sw, sh) = (37usize, 23usize);
+        let raw: Vec<u8> = (0..sw * sh * 3).map(|i| ((i * 73 + 11) % 256) as u8).collect();
+        let img = RgbImage::from_raw(sw, sh, raw.clone()).unwrap();
+        let reference = image::RgbImage::from_raw(sw as u32, sh as u32, raw).unwrap();
+        for (w, h) in [(80, 51), (37, 40), (60, 23), (768, 576), (12, 9), (5, 30), (36, 22), (1, 1)] {
+            let fast = resize_rgb(&img, w, h);
+            let slow = image::imageops::resize(&reference, w as u32, h as u32, FilterType::Triangle);
+            assert_eq!((fast.width(), fast.height()), (w, h));
+            assert!(fast.as_raw() == slow.as_raw().as_slice(), "{w}x{h} differs");
         }
     }
 

@@ -270,7 +270,7 @@ fn calibrate(
         }
         g.value_info.clear();
     }
-    let mut session: Session = runtime::session_from_bytes(&cal.to_bytes(), &SessionConfig { intra_threads: 0, optimize: false })?;
+    let mut session: Session = runtime::session_from_bytes(&cal.to_bytes(), &SessionConfig { intra_threads: 0, optimize: false, spinning: true })?;
     let mut ranges: HashMap<String, (f32, f32)> = HashMap::new();
     let mut count = 0;
     let min_max = |values: &[f32]| {

@@ -734,3 +734,20 @@ fn shared_deeplab_floor_on_hospital_photos() {
     );
     assert!(ious.len() >= 4 && mean > 0.6, "mean IoU {mean:.3}");
 }
+
+#[test]
+fn soft_max_exponential_matches_std_exp() {
+    let mut worst = 0f64;
+    for i in 0..=870_000 {
+        let x = -(i as f32) * 1e-4;
+        let (fast, exact) = (exp_nonpositive(x) as f64, (x as f64).exp());
+        worst = worst.max((fast - exact).abs() / exact);
+    }
+    assert!(worst < 5e-7, "worst relative error {worst:e}");
+    eprintln!("exp_nonpositive: worst relative error {worst:e}");
+    // Far below the range it gives a tiny positive finite value.
+    for x in [-1000.0, f32::NEG_INFINITY] {
+        let v = exp_nonpositive(x);
+        assert!(v.is_finite() && (0.0..1e-37).contains(&v), "{x} -> {v}");
+    }
+}
