@@ -166,3 +166,30 @@ fn check_runs_good_models_and_reports_bad_ones() {
     );
     assert!(t.contains("2 model(s) failed"), "{t}");
 }
+
+#[test]
+fn quantize_fails_clearly_and_writes_an_int8_twin() {
+    if !freespace_server::runtime::available_or_skip("quantize_fails_clearly_and_writes_an_int8_twin") {
+        return;
+    }
+    let tmp = tempfile::tempdir().expect("tmp");
+    let models = tmp.path().display().to_string();
+    let o = freespace(&["models", "quantize", "nope", "--models", &models]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no model folder") && text(&o).contains("models import"), "{}", text(&o));
+    write_model(&tmp.path().join("vit_fx"), |t| t);
+    let empty = tmp.path().join("no_photos");
+    std::fs::create_dir_all(&empty).expect("mkdir");
+    let e = empty.display().to_string();
+    let o = freespace(&["models", "quantize", "vit_fx", "--models", &models, "--calibration", &e]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no calibration images"), "{}", text(&o));
+    let o = freespace(&["models", "quantize", "vit_fx", "--models", &models, "--max-images", "2"]);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("vit_fx_int8: 1 Conv with int8 weights") && text(&o).contains("2 procedural indoor scenes"), "{}", text(&o));
+    let o = freespace(&["models", "check", "--models", &models, "--threads", "1", "--runs", "1"]);
+    assert!(o.status.success() && text(&o).contains("vit_fx_int8"), "{}", text(&o));
+    let o = freespace(&["models", "quantize", "vit_fx_int8", "--models", &models]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("already quantised"), "{}", text(&o));
+}

@@ -51,6 +51,9 @@ pub enum QuantizeError {
     /// Per-channel `DequantizeLinear` needs opset 13.
     #[error("the model's opset is {0}; int8 quantisation needs opset 13 or newer")]
     Opset(i64),
+    /// The graph already has quantised activations.
+    #[error("the model already has {0} QuantizeLinear/QLinear* nodes (already quantised?); quantise its float model instead")]
+    AlreadyQuantized(usize),
     /// Nothing in the graph can be quantised.
     #[error("the model has no Conv with constant weights to quantise")]
     NothingToQuantize,
@@ -350,6 +353,18 @@ pub fn quantize(
 ) -> Result<QuantizeStats, QuantizeError> {
     if m.opset() < 13 {
         return Err(QuantizeError::Opset(m.opset()));
+    }
+    // Weights stored as int8 + DequantizeLinear become float first; quantised activations
+    // mean the model is int8 already.
+    m.fold_dequantize_linear()?;
+    let quantized = m
+        .graph()
+        .node
+        .iter()
+        .filter(|n| n.op_type == "QuantizeLinear" || n.op_type.starts_with("QLinear"))
+        .count();
+    if quantized > 0 {
+        return Err(QuantizeError::AlreadyQuantized(quantized));
     }
     let p = plan(m);
     if p.convs.is_empty() {

@@ -142,6 +142,10 @@ fn quantiser_errors_name_the_problem() {
     let mut no_conv = crate::onnx::fixtures::depth("image", "out", 1.0, 0.0);
     let e = quantize(&mut no_conv, "image", &mut images(1, 0).into_iter()).expect_err("no conv");
     assert!(matches!(e, QuantizeError::NothingToQuantize), "{e}");
+    let mut twice = small_cnn(13);
+    quantize(&mut twice, "image", &mut images(2, 0).into_iter()).expect("once");
+    let e = quantize(&mut twice, "image", &mut images(2, 0).into_iter()).expect_err("twice");
+    assert!(matches!(e, QuantizeError::AlreadyQuantized(n) if n > 0), "{e}");
     let mut m = small_cnn(13);
     let e = quantize(&mut m, "image", &mut std::iter::empty()).expect_err("no images");
     assert!(matches!(e, QuantizeError::NoCalibration), "{e}");
