@@ -37,13 +37,13 @@ pub struct LabelArgs {
     depth_dir: Option<PathBuf>,
     /// Depth model folder name in the models directory ("none" for RGB-only). Default:
     /// `pydnet_indoor_int8` with a semantic prior, the float `pydnet_indoor` without one
-    /// (int8 depth costs the no-prior mode 0.07 mean IoU).
+    /// (int8 depth costs the no-prior mode 0.07 mean IoU) or on a CPU without VNNI.
     #[arg(long)]
     depth_model: Option<String>,
-    /// Semantic-prior model folder name ("none" to run without one; `deeplabv3_ade20k` for the
-    /// float model).
-    #[arg(long, default_value = freespace_server::label::DEFAULT_SEMANTIC_PRIOR)]
-    semantic_prior: String,
+    /// Semantic-prior model folder name ("none" to run without one). Default:
+    /// `deeplabv3_ade20k_int8`, or the float `deeplabv3_ade20k` on a CPU without VNNI.
+    #[arg(long)]
+    semantic_prior: Option<String>,
     /// Features model folder name (default: none for the default mode, vit_s14 otherwise).
     #[arg(long)]
     features: Option<String>,
@@ -108,13 +108,17 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         (None, ModeArg::Default) => None,
         (None, _) => Some("vit_s14".to_string()),
     };
+    let semantic_prior = match &a.semantic_prior {
+        Some(s) => none_or(s),
+        None => Some(freespace_server::label::default_semantic_prior().to_string()),
+    };
     let config = LabellerConfig {
         depth: match (&a.depth_dir, &a.depth_model) {
             (Some(_), _) => None,
             (None, Some(m)) => none_or(m),
-            (None, None) => Some(freespace_server::label::default_depth(none_or(&a.semantic_prior).is_some()).to_string()),
+            (None, None) => Some(freespace_server::label::default_depth(semantic_prior.is_some()).to_string()),
         },
-        semantic_prior: none_or(&a.semantic_prior),
+        semantic_prior,
         features,
         work_long_side: a.work_size,
         semantic_flip: !a.no_flip,

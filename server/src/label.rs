@@ -63,13 +63,47 @@ pub const DEFAULT_SEMANTIC_PRIOR: &str = "deeplabv3_ade20k_int8";
 /// int8 model scores the same as float (0.839 vs 0.838).
 pub const DEFAULT_DEPTH_WITHOUT_PRIOR: &str = "pydnet_indoor";
 
-/// The default depth model folder for a labeller with (`true`) or without a semantic prior.
-pub fn default_depth(with_semantic_prior: bool) -> &'static str {
-    if with_semantic_prior {
-        DEFAULT_DEPTH
-    } else {
-        DEFAULT_DEPTH_WITHOUT_PRIOR
+/// The float semantic prior, the default on CPUs where int8 does not pay (see [`int8_is_fast`]).
+pub const FLOAT_SEMANTIC_PRIOR: &str = "deeplabv3_ade20k";
+
+/// Whether int8 models are the default here: on x86-64 only with VNNI (AVX-512 VNNI or
+/// AVX-VNNI), where ONNX Runtime's u8×s8 kernels are fast and exact; without it they are
+/// slower and can saturate. `FREESPACE_INT8=0` or `1` overrides the detection.
+pub fn int8_is_fast() -> bool {
+    match std::env::var("FREESPACE_INT8").as_deref() {
+        Ok("0") => return false,
+        Ok("1") => return true,
+        _ => {}
     }
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx512vnni") || std::is_x86_feature_detected!("avxvnni")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        true
+    }
+}
+
+/// Default `(depth, semantic prior)` folders, with or without int8 models, for a labeller with
+/// or without a semantic prior (without one, depth is always the float model).
+pub fn default_models(int8: bool, with_semantic_prior: bool) -> (&'static str, &'static str) {
+    match (int8, with_semantic_prior) {
+        (true, true) => (DEFAULT_DEPTH, DEFAULT_SEMANTIC_PRIOR),
+        (true, false) => (DEFAULT_DEPTH_WITHOUT_PRIOR, DEFAULT_SEMANTIC_PRIOR),
+        (false, _) => (DEFAULT_DEPTH_WITHOUT_PRIOR, FLOAT_SEMANTIC_PRIOR),
+    }
+}
+
+/// The default depth model folder on this CPU for a labeller with (`true`) or without a
+/// semantic prior.
+pub fn default_depth(with_semantic_prior: bool) -> &'static str {
+    default_models(int8_is_fast(), with_semantic_prior).0
+}
+
+/// The default semantic-prior folder on this CPU.
+pub fn default_semantic_prior() -> &'static str {
+    default_models(int8_is_fast(), true).1
 }
 
 /// The float model an `_int8` folder name was quantised from, when that one exists.
@@ -81,9 +115,10 @@ fn float_twin(models_dir: &Path, name: &str) -> Option<String> {
 /// Which models the labeller uses (folder names inside the models directory; `None` = off).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LabellerConfig {
-    /// Depth model folder (default `pydnet_indoor_int8`, PyDNet++ quantised by `models import`).
+    /// Depth model folder (default `pydnet_indoor_int8`, PyDNet++ quantised by `models import`;
+    /// the float `pydnet_indoor` on CPUs without VNNI, see [`default_models`]).
     pub depth: Option<String>,
-    /// Semantic-prior model folder (default `deeplabv3_ade20k_int8`).
+    /// Semantic-prior model folder (default `deeplabv3_ade20k_int8`; float likewise).
     pub semantic_prior: Option<String>,
     /// Features model folder (default none: the default mode does not need them; the paper and
     /// Tsutsui modes use `vit_s14` when present).
@@ -108,8 +143,8 @@ pub struct LabellerConfig {
 impl Default for LabellerConfig {
     fn default() -> Self {
         Self {
-            depth: Some(DEFAULT_DEPTH.into()),
-            semantic_prior: Some(DEFAULT_SEMANTIC_PRIOR.into()),
+            depth: Some(default_depth(true).into()),
+            semantic_prior: Some(default_semantic_prior().into()),
             features: None,
             work_long_side: 512,
             hfov_deg: Intrinsics::DEFAULT_HFOV_DEG,
@@ -236,6 +271,12 @@ impl Labeller {
                 "no semantic prior: depth from the float model '{DEFAULT_DEPTH_WITHOUT_PRIOR}' (int8 depth is less accurate without a prior)"
             ));
             config.depth = Some(DEFAULT_DEPTH_WITHOUT_PRIOR.into());
+        }
+        if !int8_is_fast()
+            && (config.depth.as_deref() == Some(DEFAULT_DEPTH_WITHOUT_PRIOR)
+                || config.semantic_prior.as_deref() == Some(FLOAT_SEMANTIC_PRIOR))
+        {
+            notes.push("this CPU has no VNNI (or FREESPACE_INT8=0): the defaults are the float models".into());
         }
         Ok((Self::from_models_dir(models_dir, config)?, notes))
     }
@@ -421,7 +462,7 @@ mod tests {
             Err(LabelError::MissingModel(_))
         ));
         let (mut l, notes) = Labeller::from_models_dir_lenient(dir.path(), LabellerConfig::default()).unwrap();
-        assert_eq!(notes.len(), 2);
+        assert_eq!(notes.iter().filter(|n| n.contains("not found")).count(), 2, "{notes:?}");
         let s = render(&SceneParams { width: 64, height: 48, seed: 1, ..Default::default() });
         let out = l.label(&s.rgb, None).unwrap();
         assert!(out.notes.iter().any(|n| n.contains("RGB-only")));
@@ -504,12 +545,18 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         write_depth_fixture(&dir.path().join("pydnet_indoor"));
         write_prior_fixture(&dir.path().join("deeplabv3_ade20k"));
+        // The int8 defaults, whatever this CPU would choose.
+        let int8 = || LabellerConfig {
+            depth: Some(DEFAULT_DEPTH.into()),
+            semantic_prior: Some(DEFAULT_SEMANTIC_PRIOR.into()),
+            ..Default::default()
+        };
         // Strict: the missing int8 folder is named, with the command that writes it.
-        let err = Labeller::from_models_dir(dir.path(), LabellerConfig::default()).unwrap_err();
+        let err = Labeller::from_models_dir(dir.path(), int8()).unwrap_err();
         assert!(matches!(&err, LabelError::MissingInt8 { name, .. } if name == "pydnet_indoor"), "{err}");
         assert!(err.to_string().contains("freespace models quantize pydnet_indoor"), "{err}");
         // Lenient: the float models stand in, with a note each.
-        let (mut l, notes) = Labeller::from_models_dir_lenient(dir.path(), LabellerConfig::default()).unwrap();
+        let (mut l, notes) = Labeller::from_models_dir_lenient(dir.path(), int8()).unwrap();
         assert_eq!(notes.iter().filter(|n| n.contains("using its float model")).count(), 2, "{notes:?}");
         assert_eq!(l.config().depth.as_deref(), Some("pydnet_indoor"));
         assert_eq!(l.config().semantic_prior.as_deref(), Some("deeplabv3_ade20k"));
@@ -517,11 +564,13 @@ mod tests {
         assert_eq!(l.label(&s.rgb, None).unwrap().models, vec!["pydnet_indoor".to_string(), "deeplabv3_ade20k".to_string()]);
         // Without a semantic prior the default depth is the float model even when int8 exists.
         write_depth_fixture(&dir.path().join(DEFAULT_DEPTH));
-        let cfg = LabellerConfig { semantic_prior: None, ..Default::default() };
+        let cfg = LabellerConfig { semantic_prior: None, ..int8() };
         let (l, notes) = Labeller::from_models_dir_lenient(dir.path(), cfg).unwrap();
         assert_eq!(l.config().depth.as_deref(), Some(DEFAULT_DEPTH_WITHOUT_PRIOR), "{notes:?}");
         assert!(notes.iter().any(|n| n.contains("no semantic prior")), "{notes:?}");
-        assert_eq!((default_depth(true), default_depth(false)), (DEFAULT_DEPTH, DEFAULT_DEPTH_WITHOUT_PRIOR));
+        assert_eq!(default_models(true, true), (DEFAULT_DEPTH, DEFAULT_SEMANTIC_PRIOR));
+        assert_eq!(default_models(true, false).0, DEFAULT_DEPTH_WITHOUT_PRIOR);
+        assert_eq!(default_models(false, true), (DEFAULT_DEPTH_WITHOUT_PRIOR, FLOAT_SEMANTIC_PRIOR));
     }
 
     #[test]
