@@ -3,6 +3,7 @@
 #![deny(missing_docs)]
 
 pub mod align;
+pub mod appearance;
 pub mod cluster;
 pub mod dasp;
 pub mod geometry;

@@ -14,6 +14,7 @@
 //! plain arrays, so the whole pipeline is pure and runs in the browser too.
 
 use crate::align::{align, AlignParams, Descriptors, FeatureGrid};
+use crate::appearance::{self_trained_prior, AppearanceParams};
 use crate::cluster::{depth_prior, select_cluster, weighted_kmeans, KMeansParams, LocationPrior, Selection};
 use crate::dasp::{dasp, DaspParams};
 use crate::geometry::{fit_ground_plane_guided, ground_cues, GroundFit, GroundParams};
@@ -143,6 +144,8 @@ pub struct PipelineParams {
     pub ground: GroundParams,
     /// Cue fusion of the default mode.
     pub cues: CueParams,
+    /// Per-image appearance model of the default mode without a semantic prior (needs features).
+    pub appearance: AppearanceParams,
     /// Mask post-processing (default mode; the paper and Tsutsui modes use none).
     pub post: PostprocessParams,
 }
@@ -158,6 +161,7 @@ impl Default for PipelineParams {
             location: LocationPrior::default(),
             ground: GroundParams::default(),
             cues: CueParams::default(),
+            appearance: AppearanceParams::default(),
             post: PostprocessParams::default(),
         }
     }
@@ -267,6 +271,26 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
 
     // Descriptors: aligned features (if any) + simple per-superpixel cues.
     let desc = descriptors(&sp, &members, w, h, input, &ground, p)?;
+    // Without a semantic prior, appearance learnt from the confident geometry of this image
+    // (finest feature grid + colour; the coarser grids overfit: 0.672 on `train` with the
+    // first two grids, 0.665 with all three, 0.691 with the first).
+    let mut prior = prior;
+    if p.mode == Mode::Geometric && semantic.is_none() && ground.is_some() && !input.features.is_empty() && p.appearance.weight > 0.0 {
+        let mut q = p.clone();
+        q.cues.geometry_feature_weight = 0.0;
+        let finest = PipelineInput { features: &input.features[..1], ..*input };
+        let app = descriptors(&sp, &members, w, h, &finest, &ground, &q)?;
+        let px: Vec<u32> = sp.stats.iter().map(|s| s.pixel_count).collect();
+        match self_trained_prior(&app, &prior, &px, &p.appearance) {
+            Some(pa) => {
+                let a = p.appearance.weight.clamp(0.0, 1.0);
+                for (v, q) in prior.iter_mut().zip(&pa) {
+                    *v = (1.0 - a) * *v + a * q;
+                }
+            }
+            None => notes.push("too few confident superpixels for the appearance model: geometry alone".to_string()),
+        }
+    }
     let km = weighted_kmeans(&desc, &prior, &p.kmeans);
     let pixels: Vec<u32> = sp.stats.iter().map(|s| s.pixel_count).collect();
     let k = p.kmeans.k.max(1);

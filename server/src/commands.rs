@@ -44,7 +44,8 @@ pub struct LabelArgs {
     /// `deeplabv3_ade20k_int8`, or the float `deeplabv3_ade20k` on a CPU without VNNI.
     #[arg(long)]
     semantic_prior: Option<String>,
-    /// Features model folder name (default: none for the default mode, vit_s14 otherwise).
+    /// Features model folder name (default: none for the default mode with a semantic prior,
+    /// efficientnet_lite0 without one (its per-photo appearance model), vit_s14 otherwise).
     #[arg(long)]
     features: Option<String>,
     /// Pipeline variant.
@@ -85,6 +86,10 @@ fn none_or(s: &str) -> Option<String> {
     (!s.eq_ignore_ascii_case("none")).then(|| s.to_string())
 }
 
+/// Features model of the default mode without a semantic prior (its per-photo appearance
+/// model, `freespace_core::appearance`), used when present.
+pub const APPEARANCE_FEATURES: &str = "efficientnet_lite0";
+
 /// Runs `freespace label`; returns whether every image succeeded.
 pub fn label(a: LabelArgs) -> Result<bool> {
     let mut params: PipelineParams = match &a.params {
@@ -103,14 +108,19 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         }
         params.kmeans.k = k;
     }
-    let features = match (&a.features, a.mode) {
-        (Some(f), _) => none_or(f),
-        (None, ModeArg::Default) => None,
-        (None, _) => Some("vit_s14".to_string()),
-    };
     let semantic_prior = match &a.semantic_prior {
         Some(s) => none_or(s),
         None => Some(freespace_server::label::default_semantic_prior().to_string()),
+    };
+    let models_dir = a.models.clone().unwrap_or_else(models::default_models_dir);
+    let features = match (&a.features, a.mode) {
+        (Some(f), _) => none_or(f),
+        // Without a semantic prior the default mode learns the floor's appearance per photo.
+        (None, ModeArg::Default) if semantic_prior.is_none() && models_dir.join(APPEARANCE_FEATURES).is_dir() => {
+            Some(APPEARANCE_FEATURES.to_string())
+        }
+        (None, ModeArg::Default) => None,
+        (None, _) => Some("vit_s14".to_string()),
     };
     let config = LabellerConfig {
         depth: match (&a.depth_dir, &a.depth_model) {
@@ -126,7 +136,6 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         params,
         ..Default::default()
     };
-    let models_dir = a.models.clone().unwrap_or_else(models::default_models_dir);
     let images = collect_images(&a.images).context("listing the input photos")?;
     if images.is_empty() {
         bail!("no PNG or JPEG photos found in {:?}", a.images);

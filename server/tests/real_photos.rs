@@ -2,8 +2,8 @@
 //! `../shared/data/hospital` (65 photos, evaluation-only data that never enters the repository)
 //! with the default models must reach the target — mean IoU ≥ 0.83 on all 65 and above
 //! the ADE20K floor class alone (0.801) — and ≥ 0.85 on the `val` split; and without any
-//! semantic model, `freespace self-train` (depth + EfficientNet-Lite0 features, self-trained on
-//! its own masks) must reach the 0.70.
+//! semantic model, `freespace label` (depth + its per-photo appearance model) must stay near
+//! 0.70 and `freespace self-train` (self-trained on those masks) must reach the 0.70.
 //!
 //! Skips with a message when `../shared/data/hospital` or the imported models
 //! (`scripts/setup.sh` imports them from `../shared/models`) are absent.
@@ -120,5 +120,8 @@ fn hospital_self_training_without_a_semantic_model_reaches_0_70() {
     ]));
     println!("hospital without a semantic model: first pass {first:.3}, self-trained {all:.3}");
     assert!(all >= 0.70, "self-trained: mean IoU {all:.3} < 0.70");
+    // The first pass is `label --semantic-prior none` with its per-photo appearance model
+    // (0.6996 measured; 0.659 without it).
+    assert!(first >= 0.69, "first pass (appearance model): mean IoU {first:.3} < 0.69");
     assert!(all > first, "self-training did not improve on its first pass ({first:.3} -> {all:.3})");
 }
