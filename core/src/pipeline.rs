@@ -550,6 +550,35 @@ mod tests {
         assert!(mean >= 0.9, "mean IoU {mean:.3}: {ious:?}");
     }
 
+    /// Without a semantic prior, features switch on the per-photo appearance model; on
+    /// generated scenes (exact geometry) it must keep the floor.
+    #[test]
+    fn appearance_model_runs_without_a_semantic_prior() {
+        let mut ious = Vec::new();
+        for seed in [3u64, 4] {
+            let s = render(&SceneParams { width: 320, height: 240, seed, ..Default::default() });
+            // A stride-8 "feature" grid: mean RGB of each 8×8 block.
+            let (gw, gh) = (40, 30);
+            let mut chw = vec![0f32; 3 * gw * gh];
+            for y in 0..240 {
+                for x in 0..320 {
+                    for c in 0..3 {
+                        chw[c * gw * gh + (y / 8) * gw + x / 8] += s.rgb.get(x, y)[c] as f32 / (64.0 * 255.0);
+                    }
+                }
+            }
+            let grid = FeatureGrid::from_chw(3, gh, gw, &chw).unwrap();
+            let grids = [&grid];
+            let input = PipelineInput { rgb: &s.rgb, depth: Some(&s.depth), intrinsics: s.intrinsics, features: &grids, semantic_prior: None };
+            let on = run(&input, &PipelineParams::default()).unwrap();
+            let off_params = PipelineParams { appearance: AppearanceParams { weight: 0.0, ..Default::default() }, ..Default::default() };
+            let off = run(&input, &off_params).unwrap();
+            assert_ne!(on.prior, off.prior, "the appearance model changed nothing");
+            ious.push(confusion(&on.mask, &s.free, None).unwrap().iou());
+        }
+        assert!(ious.iter().all(|&v| v > 0.85), "{ious:?}");
+    }
+
     #[test]
     fn every_mode_runs_with_and_without_depth() {
         for p in [PipelineParams::default(), PipelineParams::paper(), PipelineParams::tsutsui()] {
