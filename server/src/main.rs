@@ -107,7 +107,7 @@ enum ModelsCommand {
     /// calibrated on photos or on procedural scenes) into another folder; about 2× faster on
     /// CPUs with VNNI.
     Quantize {
-        /// Model folder name in the models directory (e.g. deeplabv3_ade20k_fp32).
+        /// Model folder name in the models directory (e.g. deeplabv3_ade20k).
         name: String,
         /// Output folder name (default: NAME with `_fp32` replaced by, or else followed by, `_int8`).
         #[arg(long)]
@@ -355,10 +355,8 @@ fn quantize(
         (quantize::procedural_scenes(max_images), "procedural indoor scenes".to_string())
     } else {
         let mut files = freespace_server::batch::collect_images(calibration)?;
-        if let Some(l) = list {
-            let text = std::fs::read_to_string(l).with_context(|| format!("reading {}", l.display()))?;
-            let stems: std::collections::HashSet<&str> = text.lines().map(str::trim).filter(|s| !s.is_empty()).collect();
-            files.retain(|f| f.file_stem().and_then(|s| s.to_str()).is_some_and(|s| stems.contains(s)));
+        if let Some(stems) = train_cmd::read_list(&list.map(Path::to_path_buf))? {
+            files.retain(|f| f.file_stem().and_then(|s| s.to_str()).is_some_and(|s| stems.iter().any(|t| t == s)));
         }
         files.sort();
         files.truncate(max_images);

@@ -119,7 +119,8 @@ pub struct TrainArgs {
     head_dim: usize,
 }
 
-fn read_list(p: &Option<PathBuf>) -> Result<Option<Vec<String>>> {
+/// The stems a list file names (one per line), `None` without a file.
+pub(crate) fn read_list(p: &Option<PathBuf>) -> Result<Option<Vec<String>>> {
     Ok(match p {
         Some(p) => Some(
             std::fs::read_to_string(p)

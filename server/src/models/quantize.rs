@@ -499,13 +499,12 @@ pub fn quantize(
 }
 
 /// Basic-optimises `src` with ONNX Runtime (scratch file `scratch`, removed afterwards), then
-/// quantises it with ranges from `images` preprocessed as `spec` says (the working size the
-/// labeller uses; `long_side` overrides a `multiple_of` model's long side).
+/// quantises it with ranges from `images` preprocessed as `spec` says (the input size the
+/// labeller uses).
 pub fn quantize_file(
     src: &Path,
     scratch: &Path,
     spec: &InputSpec,
-    long_side: Option<u32>,
     images: &[RgbImage],
 ) -> Result<(OnnxModel, QuantizeStats), QuantizeError> {
     if images.is_empty() {
@@ -517,7 +516,7 @@ pub fn quantize_file(
     let _ = std::fs::remove_file(scratch);
     let mut m = loaded?;
     let mut it = images.iter().map(|im| {
-        let plan = preprocess::plan(spec, im.width(), im.height(), long_side);
+        let plan = preprocess::plan(spec, im.width(), im.height(), None);
         ([1usize, 3, plan.tensor_h, plan.tensor_w], preprocess::to_tensor(im, spec, &plan))
     });
     let stats = quantize(&mut m, &spec.name, &mut it)?;
@@ -557,7 +556,7 @@ pub fn quantize_folder(
     std::fs::create_dir_all(dst_dir).map_err(|source| QuantizeError::Io { path: dst_dir.to_path_buf(), source })?;
     let scratch = dst_dir.join(".basic-optimized.onnx");
     let dst = dst_dir.join("model.onnx");
-    let (m, stats) = quantize_file(&src, &scratch, &manifest.input, None, images)?;
+    let (m, stats) = quantize_file(&src, &scratch, &manifest.input, images)?;
     let _ = std::fs::remove_file(&dst);
     m.save(&dst).map_err(QuantizeError::from)?;
     manifest.file = "model.onnx".into();
