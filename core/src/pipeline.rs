@@ -274,14 +274,14 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
     // Without a semantic prior, appearance learnt from the confident geometry of this image
     // (finest feature grid + colour; the coarser grids overfit: 0.672 on `train` with the
     // first two grids, 0.665 with all three, 0.691 with the first).
+    let pixels: Vec<u32> = sp.stats.iter().map(|s| s.pixel_count).collect();
     let mut prior = prior;
     if p.mode == Mode::Geometric && semantic.is_none() && ground.is_some() && !input.features.is_empty() && p.appearance.weight > 0.0 {
         let mut q = p.clone();
         q.cues.geometry_feature_weight = 0.0;
         let finest = PipelineInput { features: &input.features[..1], ..*input };
         let app = descriptors(&sp, &members, w, h, &finest, &ground, &q)?;
-        let px: Vec<u32> = sp.stats.iter().map(|s| s.pixel_count).collect();
-        match self_trained_prior(&app, &prior, &px, &p.appearance) {
+        match self_trained_prior(&app, &prior, &pixels, &p.appearance) {
             Some(pa) => {
                 let a = p.appearance.weight.clamp(0.0, 1.0);
                 for (v, q) in prior.iter_mut().zip(&pa) {
@@ -292,7 +292,6 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         }
     }
     let km = weighted_kmeans(&desc, &prior, &p.kmeans);
-    let pixels: Vec<u32> = sp.stats.iter().map(|s| s.pixel_count).collect();
     let k = p.kmeans.k.max(1);
     let free_cluster = match p.mode {
         Mode::Paper => {
