@@ -113,11 +113,7 @@ fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportE
     let src = models_dir.join(folder);
     let name = int8_name(folder);
     let dst = models_dir.join(&name);
-    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-    let fresh = matches!(
-        (mtime(&dst.join("model.onnx")), mtime(&src.join("model.onnx"))),
-        (Some(d), Some(s)) if d >= s
-    ) && dst.join(super::MANIFEST_FILE).is_file();
+    let fresh = as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && dst.join(super::MANIFEST_FILE).is_file();
     if fresh {
         return Ok(vec![format!("  {name}: {} (int8, up to date)", dst.display())]);
     }
@@ -141,10 +137,15 @@ fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportE
     }
 }
 
+/// `true` when both files exist and `dst` was modified no earlier than `src`.
+fn as_new_as(dst: &Path, src: &Path) -> bool {
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    matches!((mtime(dst), mtime(src)), (Some(d), Some(s)) if d >= s)
+}
+
 /// `true` when `dst` exists, is at least as new as `src` and already has every edit.
 fn up_to_date(folder: &str, src: &Path, dst: &Path) -> bool {
-    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-    if !matches!((mtime(dst), mtime(src)), (Some(d), Some(s)) if d >= s) {
+    if !as_new_as(dst, src) {
         return false;
     }
     match OnnxModel::load(dst) {
