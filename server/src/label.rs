@@ -240,21 +240,38 @@ impl Labeller {
     /// configuration (returned as a note) so the pipeline degrades, e.g. to RGB-only mode.
     pub fn from_models_dir_lenient(models_dir: &Path, mut config: LabellerConfig) -> Result<(Self, Vec<String>), LabelError> {
         let mut notes = Vec::new();
-        for (role, slot) in [
-            ("depth", &mut config.depth),
-            ("semantic prior", &mut config.semantic_prior),
-            ("features", &mut config.features),
+        // A default folder that is missing gives way to the role's next installed default
+        // (e.g. the hub's Depth Anything V2 where PyDNet++ was never imported).
+        let roles = crate::policy::RoleModels::installed(models_dir);
+        let defaults_of = |role: &str| -> Vec<&'static str> {
+            match role {
+                "depth" => [crate::policy::depth_preference(true, true), crate::policy::depth_preference(false, false)].concat(),
+                "semantic prior" => crate::policy::semantic_prior_preference(true).to_vec(),
+                _ => Vec::new(),
+            }
+        };
+        for (role, slot, alternative) in [
+            ("depth", &mut config.depth, roles.depth.clone()),
+            ("semantic prior", &mut config.semantic_prior, roles.semantic_prior.clone()),
+            ("features", &mut config.features, None),
         ] {
             if let Some(n) = slot.clone() {
                 if models_dir.join(&n).is_dir() {
                     continue;
                 }
+                let alternative = alternative.filter(|_| defaults_of(role).contains(&n.as_str()));
                 if let Some(float) = float_twin(models_dir, &n) {
                     notes.push(format!(
                         "{role} model '{n}' not found in {}: using its float model '{float}' (`freespace models import` writes the faster int8 one)",
                         models_dir.display()
                     ));
                     *slot = Some(float);
+                } else if let Some(alt) = alternative {
+                    notes.push(format!(
+                        "{role} model '{n}' not found in {}: using the installed default '{alt}'",
+                        models_dir.display()
+                    ));
+                    *slot = Some(alt);
                 } else {
                     notes.push(format!("{role} model '{n}' not found in {}: running without it", models_dir.display()));
                     *slot = None;

@@ -9,4 +9,5 @@ pub mod hub;
 pub mod label;
 pub mod models;
 pub mod onnx;
+pub mod policy;
 pub mod runtime;
