@@ -44,17 +44,43 @@ pub enum PipelineError {
     },
 }
 
-/// Which variant of the method runs.
+/// Which variant of the method runs. Names (serde, [`std::str::FromStr`], [`std::fmt::Display`]):
+/// `geometric` (alias `default`, the CLI's name for it), `paper`, `tsutsui`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum Mode {
     /// Ground-plane guided (default): works on real photos.
     #[default]
+    #[serde(alias = "default")]
     Geometric,
     /// The depth-guided paper as published.
     Paper,
     /// Tsutsui et al., RGB only.
     Tsutsui,
+}
+
+/// A mode name that is none of `geometric` (alias `default`), `paper`, `tsutsui`.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+#[error("unknown mode '{0}': expected geometric (alias default), paper or tsutsui")]
+pub struct UnknownMode(pub String);
+
+impl std::str::FromStr for Mode {
+    type Err = UnknownMode;
+    /// Parses a mode name with the serde derive above (one parser for JSON, CLI and HTTP).
+    fn from_str(s: &str) -> Result<Self, UnknownMode> {
+        use serde::de::value::{Error, StrDeserializer};
+        Mode::deserialize(StrDeserializer::<Error>::new(s)).map_err(|_| UnknownMode(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Mode::Geometric => "geometric",
+            Mode::Paper => "paper",
+            Mode::Tsutsui => "tsutsui",
+        })
+    }
 }
 
 /// How strongly each cue enters the default mode. Defaults were chosen on generated scenes
@@ -522,6 +548,26 @@ mod tests {
     use super::*;
     use crate::metrics::confusion;
     use crate::scene::{render, SceneKind, SceneParams};
+
+    #[test]
+    fn mode_names_round_trip_and_default_is_an_alias() {
+        for m in [Mode::Geometric, Mode::Paper, Mode::Tsutsui] {
+            assert_eq!(m.to_string().parse::<Mode>(), Ok(m));
+        }
+        assert_eq!("default".parse::<Mode>(), Ok(Mode::Geometric));
+        let e = "Paper".parse::<Mode>().unwrap_err();
+        assert_eq!(e.to_string(), "unknown mode 'Paper': expected geometric (alias default), paper or tsutsui");
+        // A params file may name the mode either way; it always serialises as `geometric`.
+        let p: PipelineParams = serde_json_like_mode("default");
+        assert_eq!(p.mode, Mode::Geometric);
+    }
+
+    /// `PipelineParams` deserialised from `{"mode": NAME}` (core has no JSON dependency: the
+    /// serde value deserializer stands in).
+    fn serde_json_like_mode(name: &str) -> PipelineParams {
+        use serde::de::value::{Error, MapDeserializer};
+        PipelineParams::deserialize(MapDeserializer::<_, Error>::new([("mode", name)].into_iter())).unwrap()
+    }
 
     fn iou_on(seed: u64, kind: SceneKind, p: &PipelineParams, with_depth: bool) -> f64 {
         let s = render(&SceneParams { width: 320, height: 240, seed, kind, ..Default::default() });

@@ -11,6 +11,7 @@ use serde::Serialize;
 
 use crate::eval::{overlay, png_bytes, read_rgb, write_file, EvalError};
 use crate::label::{LabelError, Labeller, LabellerConfig, StageTimings};
+use crate::policy::Resolved;
 
 /// Batch options.
 #[derive(Debug, Clone)]
@@ -19,7 +20,8 @@ pub struct BatchOptions {
     pub images: Vec<PathBuf>,
     /// Output folder for `<stem>.png` masks (0 / 255).
     pub out: PathBuf,
-    /// Optional folder of 16-bit PNG sensor depth in millimetres, `<stem>.png`.
+    /// Optional folder of 16-bit PNG sensor depth in millimetres, `<stem>.png` (the rule of
+    /// [`crate::policy::sensor_depth`]: anything else is that photo's error).
     pub depth_dir: Option<PathBuf>,
     /// Optional folder for overlay pictures.
     pub overlays: Option<PathBuf>,
@@ -90,8 +92,7 @@ pub fn collect_images(inputs: &[PathBuf]) -> std::io::Result<Vec<PathBuf>> {
 
 fn read_depth_mm(path: &Path) -> Result<DepthMap, String> {
     let img = image::open(path).map_err(|e| format!("depth {}: {e}", path.display()))?;
-    let g = img.to_luma16();
-    DepthMap::from_millimetres(g.width() as usize, g.height() as usize, g.as_raw()).map_err(|e| e.to_string())
+    crate::policy::sensor_depth(img).map_err(|e| format!("depth {}: {e}", path.display()))
 }
 
 fn label_one(l: &mut Labeller, path: &Path, o: &BatchOptions) -> ImageLog {
@@ -133,28 +134,25 @@ fn label_one(l: &mut Labeller, path: &Path, o: &BatchOptions) -> ImageLog {
     log
 }
 
-/// Labels every image; `progress(done, total)` is called after each one. Errors loading the
-/// models are returned; errors on single images are recorded in the log.
+/// Labels every image with the configuration the policy resolved
+/// ([`crate::policy::labeller_config`]: its models are loaded as they are, its notes go to the
+/// log); `progress(done, total)` is called after each one. Errors loading the models are
+/// returned; errors on single images are recorded in the log.
 pub fn label_batch(
     models_dir: &Path,
-    config: LabellerConfig,
+    resolved: Resolved,
     opts: &BatchOptions,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<BatchLog, LabelError> {
     let jobs = opts.jobs.clamp(1, opts.images.len().max(1));
-    let mut config = config;
+    let Resolved { mut config, notes } = resolved;
     if config.threads == 0 && jobs > 1 {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         config.threads = (cores / jobs).max(1);
     }
     let mut labellers = Vec::new();
-    let mut notes = Vec::new();
     for _ in 0..jobs {
-        let (l, n) = Labeller::from_models_dir_lenient(models_dir, config.clone())?;
-        if notes.is_empty() {
-            notes = n;
-        }
-        labellers.push(l);
+        labellers.push(Labeller::from_models_dir(models_dir, config.clone())?);
     }
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
@@ -195,6 +193,10 @@ mod tests {
             image::ImageBuffer::<image::Luma<u16>, _>::from_raw(160, 120, mm).unwrap().save(depth.join(format!("s{seed}.png"))).unwrap();
         }
         std::fs::write(imgs.join("broken.png"), b"\x89PNG truncated").unwrap();
+        // An 8-bit depth PNG is that photo's error (never rescaled), as in `POST /segment`.
+        let s = render(&SceneParams { width: 160, height: 120, seed: 9, ..Default::default() });
+        image::RgbImage::from_raw(160, 120, s.rgb.as_raw().to_vec()).unwrap().save(imgs.join("d8.png")).unwrap();
+        image::GrayImage::from_raw(160, 120, vec![40u8; 160 * 120]).unwrap().save(depth.join("d8.png")).unwrap();
         let opts = BatchOptions {
             images: collect_images(&[imgs.clone()]).unwrap(),
             out: out.clone(),
@@ -204,10 +206,14 @@ mod tests {
             jobs: 2,
         };
         let cfg = LabellerConfig { depth: None, semantic_prior: None, features: None, ..Default::default() };
+        let cfg = Resolved { config: cfg, notes: vec![] };
         let models = tempfile::tempdir().unwrap();
         let log = label_batch(models.path(), cfg.clone(), &opts, &|_, _| {}).unwrap();
-        assert_eq!(log.images.len(), 3);
-        assert_eq!(log.failed(), 1);
+        assert_eq!(log.images.len(), 4);
+        assert_eq!(log.failed(), 2);
+        let d8 = log.images.iter().find(|i| i.image.ends_with("d8.png")).unwrap();
+        assert_eq!(d8.status, "failed");
+        assert!(d8.error.as_deref().is_some_and(|e| e.contains("16-bit grayscale") && e.contains("8-bit")), "{:?}", d8.error);
         assert!(out.join("s0.png").exists() && out.join("s1.png").exists());
         let again = label_batch(models.path(), cfg, &opts, &|_, _| {}).unwrap();
         assert_eq!(again.images.iter().filter(|i| i.status == "skipped").count(), 2);

@@ -1,27 +1,17 @@
 //! `freespace label` and `freespace eval`: argument parsing and the binary-edge glue (progress
-//! bar, files, exit codes) over [`freespace_server::batch`] and [`freespace_server::eval`].
+//! bar, files, exit codes) over [`freespace_server::batch`] and [`freespace_server::eval`]. The
+//! labeller configuration comes from [`freespace_server::policy`], as for `serve`.
 
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, ValueEnum};
-use freespace_core::pipeline::{Mode, PipelineParams};
+use clap::Args;
+use freespace_core::pipeline::Mode;
 use freespace_server::batch::{collect_images, label_batch, BatchOptions};
 use freespace_server::eval::{evaluate_only, write_file};
-use freespace_server::label::LabellerConfig;
 use freespace_server::models;
+use freespace_server::policy::{labeller_config, LabelRequest, ModelChoice};
 use indicatif::{ProgressBar, ProgressStyle};
-
-/// Pipeline variant on the command line.
-#[derive(Debug, Clone, Copy, ValueEnum)]
-pub enum ModeArg {
-    /// Ground plane + semantic prior + superpixels (works on real photos).
-    Default,
-    /// The depth-guided paper as published (largest-depth cluster).
-    Paper,
-    /// Tsutsui et al., RGB only (location prior, cluster 0).
-    Tsutsui,
-}
 
 /// `freespace label`.
 #[derive(Debug, Args)]
@@ -32,29 +22,37 @@ pub struct LabelArgs {
     /// Output folder for masks (`<stem>.png`, 0 = not free, 255 = free, input resolution).
     #[arg(long)]
     out: PathBuf,
-    /// Sensor depth folder: 16-bit PNG in millimetres, `<stem>.png`, aligned with the photos.
+    /// Sensor depth folder: 16-bit grayscale PNG in millimetres (0 = no reading), `<stem>.png`,
+    /// aligned with the photos; replaces the depth model. Other PNGs (8-bit) are that photo's error.
     #[arg(long)]
     depth_dir: Option<PathBuf>,
-    /// Depth model folder name in the models directory ("none" for RGB-only). Default:
-    /// `pydnet_indoor_int8` with a semantic prior, the float `pydnet_indoor` without one
-    /// (int8 depth costs the no-prior mode 0.07 mean IoU) or on a CPU without VNNI.
+    /// Depth model folder name in the models directory ("none" for RGB-only). Default: the
+    /// policy's (`pydnet_indoor_int8` with a semantic prior, the float `pydnet_indoor` without
+    /// one or on a CPU without VNNI; none in the Tsutsui mode).
     #[arg(long)]
     depth_model: Option<String>,
     /// Semantic-prior model folder name ("none" to run without one). Default:
-    /// `deeplabv3_ade20k_int8`, or the float `deeplabv3_ade20k` on a CPU without VNNI.
+    /// `deeplabv3_ade20k_int8`, or the float `deeplabv3_ade20k` on a CPU without VNNI; only the
+    /// default mode uses one.
     #[arg(long)]
     semantic_prior: Option<String>,
-    /// Features model folder name (default: none for the default mode with a semantic prior,
-    /// efficientnet_lite0 without one (its per-photo appearance model), vit_s14 otherwise).
+    /// Features model folder name ("none" for none). Default: none for the default mode with a
+    /// semantic prior, efficientnet_lite0 without one (its per-photo appearance model), vit_s14
+    /// (else efficientnet_lite0) for the paper and Tsutsui modes.
     #[arg(long)]
     features: Option<String>,
-    /// Pipeline variant.
-    #[arg(long, value_enum, default_value = "default")]
-    mode: ModeArg,
-    /// Clusters of the weighted k-means (paper: 5).
+    /// Pipeline variant: default (alias geometric), paper or tsutsui. Default: the --params
+    /// file's `mode`, else default.
+    #[arg(long, value_parser = parse_mode)]
+    mode: Option<Mode>,
+    /// Clusters of the weighted k-means (default 5; Tsutsui 4).
     #[arg(long)]
     k: Option<usize>,
-    /// Pipeline parameters as JSON (a `PipelineParams` object; missing fields keep defaults).
+    /// Superpixel count (DASP and SLIC; default 600 DASP superpixels).
+    #[arg(long)]
+    superpixels: Option<usize>,
+    /// Pipeline parameters as JSON (a partial `PipelineParams` object merged over the mode's
+    /// parameters: missing fields keep the mode's values).
     #[arg(long)]
     params: Option<PathBuf>,
     /// Folder for overlay pictures.
@@ -82,81 +80,105 @@ pub struct LabelArgs {
     sequential_models: bool,
 }
 
-fn none_or(s: &str) -> Option<String> {
-    (!s.eq_ignore_ascii_case("none")).then(|| s.to_string())
+/// `--mode`: `Mode`'s own parser (the names `POST /segment` takes too).
+fn parse_mode(s: &str) -> Result<Mode, freespace_core::pipeline::UnknownMode> {
+    s.parse()
 }
 
-/// Features model of the default mode without a semantic prior (its per-photo appearance
-/// model, `freespace_core::appearance`), used when present.
-pub const APPEARANCE_FEATURES: &str = "efficientnet_lite0";
+impl LabelArgs {
+    /// The policy request these arguments make.
+    fn request(&self) -> Result<LabelRequest> {
+        let params = match &self.params {
+            Some(p) => Some(
+                serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
+                    .with_context(|| format!("{} is not valid JSON", p.display()))?,
+            ),
+            None => None,
+        };
+        Ok(LabelRequest {
+            mode: self.mode,
+            k: self.k,
+            superpixels: self.superpixels,
+            params,
+            sensor_depth: self.depth_dir.is_some(),
+            depth: ModelChoice::from_arg(self.depth_model.as_deref()),
+            semantic_prior: ModelChoice::from_arg(self.semantic_prior.as_deref()),
+            features: ModelChoice::from_arg(self.features.as_deref()),
+            work_long_side: Some(self.work_size),
+            flip: Some(!self.no_flip),
+            threads: 0,
+            concurrent_models: !self.sequential_models && self.jobs <= 1,
+        })
+    }
+}
+
+/// The files of one `label` run.
+#[derive(Debug, Clone)]
+pub struct LabelIo {
+    /// Photos: files or folders.
+    pub images: Vec<PathBuf>,
+    /// Mask folder.
+    pub out: PathBuf,
+    /// Sensor depth folder.
+    pub depth_dir: Option<PathBuf>,
+    /// Overlay folder.
+    pub overlays: Option<PathBuf>,
+    /// Models directory.
+    pub models_dir: PathBuf,
+    /// Parallel workers.
+    pub jobs: usize,
+    /// Relabel existing masks.
+    pub force: bool,
+}
 
 /// Runs `freespace label`; returns whether every image succeeded.
 pub fn label(a: LabelArgs) -> Result<bool> {
-    let mut params: PipelineParams = match &a.params {
-        Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?)
-            .with_context(|| format!("{} is not a valid PipelineParams JSON object", p.display()))?,
-        None => PipelineParams::default(),
+    let req = a.request()?;
+    let io = LabelIo {
+        images: a.images,
+        out: a.out,
+        depth_dir: a.depth_dir,
+        overlays: a.overlays,
+        models_dir: a.models.unwrap_or_else(models::default_models_dir),
+        jobs: a.jobs,
+        force: a.force,
     };
-    match a.mode {
-        ModeArg::Default => params.mode = Mode::Geometric,
-        ModeArg::Paper => params = PipelineParams { mode: Mode::Paper, ..params },
-        ModeArg::Tsutsui => params = PipelineParams { mode: Mode::Tsutsui, kmeans: freespace_core::cluster::KMeansParams { k: 4, ..params.kmeans }, ..params },
-    }
-    if let Some(k) = a.k {
-        if k == 0 {
-            bail!("--k must be at least 1");
-        }
-        params.kmeans.k = k;
-    }
-    let semantic_prior = match &a.semantic_prior {
-        Some(s) => none_or(s),
-        None => Some(freespace_server::label::default_semantic_prior().to_string()),
-    };
-    let models_dir = a.models.clone().unwrap_or_else(models::default_models_dir);
-    let features = match (&a.features, a.mode) {
-        (Some(f), _) => none_or(f),
-        // Without a semantic prior the default mode learns the floor's appearance per photo.
-        (None, ModeArg::Default) if semantic_prior.is_none() && models_dir.join(APPEARANCE_FEATURES).is_dir() => {
-            Some(APPEARANCE_FEATURES.to_string())
-        }
-        (None, ModeArg::Default) => None,
-        (None, _) => Some("vit_s14".to_string()),
-    };
-    let config = LabellerConfig {
-        depth: match (&a.depth_dir, &a.depth_model) {
-            (Some(_), _) => None,
-            (None, Some(m)) => none_or(m),
-            (None, None) => Some(freespace_server::label::default_depth(semantic_prior.is_some()).to_string()),
-        },
-        semantic_prior,
-        features,
-        work_long_side: a.work_size,
-        semantic_flip: !a.no_flip,
-        concurrent_models: !a.sequential_models && a.jobs <= 1,
-        params,
-        ..Default::default()
-    };
-    let images = collect_images(&a.images).context("listing the input photos")?;
+    run_label(&io, &req)
+}
+
+/// Labels `io`'s photos as `req` asks (the policy resolves the models and parameters; whether
+/// sensor depth is given follows `io.depth_dir`); returns whether every image succeeded.
+pub fn run_label(io: &LabelIo, req: &LabelRequest) -> Result<bool> {
+    let req = LabelRequest { sensor_depth: io.depth_dir.is_some(), ..req.clone() };
+    let resolved = labeller_config(&io.models_dir, &req)?;
+    let images = collect_images(&io.images).context("listing the input photos")?;
     if images.is_empty() {
-        bail!("no PNG or JPEG photos found in {:?}", a.images);
+        bail!("no PNG or JPEG photos found in {:?}", io.images);
     }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create the output folder {}", a.out.display()))?;
-    if let Some(o) = &a.overlays {
+    std::fs::create_dir_all(&io.out).with_context(|| format!("cannot create the output folder {}", io.out.display()))?;
+    if let Some(o) = &io.overlays {
         std::fs::create_dir_all(o).with_context(|| format!("cannot create the overlay folder {}", o.display()))?;
     }
-    let opts = BatchOptions { images, out: a.out.clone(), depth_dir: a.depth_dir.clone(), overlays: a.overlays.clone(), force: a.force, jobs: a.jobs };
+    let opts = BatchOptions {
+        images,
+        out: io.out.clone(),
+        depth_dir: io.depth_dir.clone(),
+        overlays: io.overlays.clone(),
+        force: io.force,
+        jobs: io.jobs,
+    };
     let bar = ProgressBar::new(opts.images.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed} elapsed, ETA {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let log = label_batch(&models_dir, config, &opts, &|done, _| bar.set_position(done as u64))
+    let log = label_batch(&io.models_dir, resolved, &opts, &|done, _| bar.set_position(done as u64))
         .context("loading the models (run scripts/setup.sh, or pass --models DIR)")?;
     bar.finish_and_clear();
     for n in &log.notes {
         eprintln!("note: {n}");
     }
-    let path = a.out.join("label-log.json");
+    let path = io.out.join("label-log.json");
     write_file(&path, serde_json::to_string_pretty(&log)?.as_bytes())?;
     let labelled: Vec<_> = log.images.iter().filter(|i| i.status == "labelled").collect();
     let mean_ms = labelled.iter().filter_map(|i| i.timings.map(|t| t.total_ms)).sum::<f64>() / labelled.len().max(1) as f64;

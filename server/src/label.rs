@@ -38,6 +38,14 @@ pub enum LabelError {
     /// A model folder named in the configuration does not exist.
     #[error("model folder {0} does not exist; run scripts/setup.sh or pass --models DIR")]
     MissingModel(PathBuf),
+    /// A configuration names a model this labeller did not load (see [`Labeller::load_also`]).
+    #[error("the {role} model '{name}' was not loaded by this labeller")]
+    NotLoaded {
+        /// `depth`, `semantic prior` or `features`.
+        role: &'static str,
+        /// The folder name.
+        name: String,
+    },
     /// The int8 twin of a model is missing but the float model is there.
     #[error(
         "int8 model folder {int8} does not exist (its float model {float} does): run `freespace models import` \
@@ -193,13 +201,31 @@ pub struct Labelled {
 }
 
 /// Loaded models plus the pipeline configuration. Sessions need `&mut` to run, so a server
-/// keeps one `Labeller` per worker.
+/// keeps one `Labeller` per worker. A labeller may hold the models of several configurations
+/// (one session per folder, [`Labeller::load_also`]) and run any of them ([`Labeller::label_as`]).
 #[derive(Debug)]
 pub struct Labeller {
     config: LabellerConfig,
-    depth: Option<DepthModel>,
-    semantic: Option<SemanticPriorModel>,
-    features: Option<FeatureModel>,
+    session: SessionConfig,
+    depth: Vec<(String, DepthModel)>,
+    semantic: Vec<(String, SemanticPriorModel)>,
+    features: Vec<(String, FeatureModel)>,
+}
+
+/// The loaded model named `name` (`None` when no name is configured).
+fn find<'a, M>(
+    models: &'a mut [(String, M)],
+    role: &'static str,
+    name: &Option<String>,
+) -> Result<Option<&'a mut M>, LabelError> {
+    match name {
+        None => Ok(None),
+        Some(n) => models
+            .iter_mut()
+            .find(|(k, _)| k == n)
+            .map(|(_, m)| Some(m))
+            .ok_or_else(|| LabelError::NotLoaded { role, name: n.clone() }),
+    }
 }
 
 fn open_dir(models_dir: &Path, name: &Option<String>) -> Result<Option<PathBuf>, LabelError> {
@@ -228,73 +254,68 @@ impl Labeller {
             (t, _) => t,
         };
         // The models take turns on the same cores: no spin-waiting (see `SessionConfig::spinning`).
-        let sc = SessionConfig { spinning: false, ..SessionConfig::with_threads(threads) };
-        let depth = open_dir(models_dir, &config.depth)?.map(|p| DepthModel::open(&p, &sc)).transpose()?;
-        let semantic =
-            open_dir(models_dir, &config.semantic_prior)?.map(|p| SemanticPriorModel::open(&p, &sc)).transpose()?;
-        let features = open_dir(models_dir, &config.features)?.map(|p| FeatureModel::open(&p, &sc)).transpose()?;
-        Ok(Self { config, depth, semantic, features })
+        let session = SessionConfig { spinning: false, ..SessionConfig::with_threads(threads) };
+        let mut l = Self { config: config.clone(), session, depth: Vec::new(), semantic: Vec::new(), features: Vec::new() };
+        l.load_also(models_dir, &config)?;
+        Ok(l)
+    }
+
+    /// Loads the models of `other` that are not loaded yet (same session settings), so that
+    /// [`Labeller::label_as`] can run `other` too.
+    pub fn load_also(&mut self, models_dir: &Path, other: &LabellerConfig) -> Result<(), LabelError> {
+        fn add<M>(
+            list: &mut Vec<(String, M)>,
+            models_dir: &Path,
+            name: &Option<String>,
+            open: impl Fn(&Path) -> Result<M, ModelError>,
+        ) -> Result<(), LabelError> {
+            match name {
+                Some(n) if !list.iter().any(|(k, _)| k == n) => {
+                    if let Some(p) = open_dir(models_dir, name)? {
+                        list.push((n.clone(), open(&p)?));
+                    }
+                    Ok(())
+                }
+                _ => Ok(()),
+            }
+        }
+        let sc = self.session.clone();
+        add(&mut self.depth, models_dir, &other.depth, |p| DepthModel::open(p, &sc))?;
+        add(&mut self.semantic, models_dir, &other.semantic_prior, |p| SemanticPriorModel::open(p, &sc))?;
+        add(&mut self.features, models_dir, &other.features, |p| FeatureModel::open(p, &sc))?;
+        Ok(())
+    }
+
+    /// `config` without the models this labeller has not loaded, and the `(role, folder)`
+    /// pairs it dropped.
+    pub fn loaded_part(&self, config: &LabellerConfig) -> (LabellerConfig, Vec<(&'static str, String)>) {
+        fn keep<M>(list: &[(String, M)], role: &'static str, slot: &mut Option<String>, dropped: &mut Vec<(&'static str, String)>) {
+            if let Some(n) = slot.as_ref().filter(|n| !list.iter().any(|(k, _)| k == *n)) {
+                dropped.push((role, n.clone()));
+                *slot = None;
+            }
+        }
+        let mut c = config.clone();
+        let mut dropped = Vec::new();
+        keep(&self.depth, "depth", &mut c.depth, &mut dropped);
+        keep(&self.semantic, "semantic prior", &mut c.semantic_prior, &mut dropped);
+        keep(&self.features, "features", &mut c.features, &mut dropped);
+        (c, dropped)
+    }
+
+    /// Folder names of every loaded model (depth, semantic prior, features).
+    pub fn loaded(&self) -> Vec<String> {
+        let d = self.depth.iter().map(|(k, _)| k);
+        let s = self.semantic.iter().map(|(k, _)| k);
+        d.chain(s).chain(self.features.iter().map(|(k, _)| k)).cloned().collect()
     }
 
     /// Like [`Labeller::from_models_dir`], but a missing model folder is dropped from the
     /// configuration (returned as a note) so the pipeline degrades, e.g. to RGB-only mode.
-    pub fn from_models_dir_lenient(models_dir: &Path, mut config: LabellerConfig) -> Result<(Self, Vec<String>), LabelError> {
-        let mut notes = Vec::new();
+    pub fn from_models_dir_lenient(models_dir: &Path, config: LabellerConfig) -> Result<(Self, Vec<String>), LabelError> {
         // A default folder that is missing gives way to the role's next installed default
         // (e.g. the hub's Depth Anything V2 where PyDNet++ was never imported).
-        let roles = crate::policy::RoleModels::installed(models_dir);
-        let defaults_of = |role: &str| -> Vec<&'static str> {
-            match role {
-                "depth" => [crate::policy::depth_preference(true, true), crate::policy::depth_preference(false, false)].concat(),
-                "semantic prior" => crate::policy::semantic_prior_preference(true).to_vec(),
-                _ => Vec::new(),
-            }
-        };
-        for (role, slot, alternative) in [
-            ("depth", &mut config.depth, roles.depth.clone()),
-            ("semantic prior", &mut config.semantic_prior, roles.semantic_prior.clone()),
-            ("features", &mut config.features, None),
-        ] {
-            if let Some(n) = slot.clone() {
-                if models_dir.join(&n).is_dir() {
-                    continue;
-                }
-                let alternative = alternative.filter(|_| defaults_of(role).contains(&n.as_str()));
-                if let Some(float) = float_twin(models_dir, &n) {
-                    notes.push(format!(
-                        "{role} model '{n}' not found in {}: using its float model '{float}' (`freespace models import` writes the faster int8 one)",
-                        models_dir.display()
-                    ));
-                    *slot = Some(float);
-                } else if let Some(alt) = alternative {
-                    notes.push(format!(
-                        "{role} model '{n}' not found in {}: using the installed default '{alt}'",
-                        models_dir.display()
-                    ));
-                    *slot = Some(alt);
-                } else {
-                    notes.push(format!("{role} model '{n}' not found in {}: running without it", models_dir.display()));
-                    *slot = None;
-                }
-            }
-        }
-        // Without a prior the default int8 depth gives way to the float model (see
-        // `DEFAULT_DEPTH_WITHOUT_PRIOR`).
-        if config.semantic_prior.is_none()
-            && config.depth.as_deref() == Some(DEFAULT_DEPTH)
-            && models_dir.join(DEFAULT_DEPTH_WITHOUT_PRIOR).is_dir()
-        {
-            notes.push(format!(
-                "no semantic prior: depth from the float model '{DEFAULT_DEPTH_WITHOUT_PRIOR}' (int8 depth is less accurate without a prior)"
-            ));
-            config.depth = Some(DEFAULT_DEPTH_WITHOUT_PRIOR.into());
-        }
-        if !int8_is_fast()
-            && (config.depth.as_deref() == Some(DEFAULT_DEPTH_WITHOUT_PRIOR)
-                || config.semantic_prior.as_deref() == Some(FLOAT_SEMANTIC_PRIOR))
-        {
-            notes.push("this CPU has no VNNI (or FREESPACE_INT8=0): the defaults are the float models".into());
-        }
+        let (config, notes) = crate::policy::Policy::scan(models_dir).available(config);
         Ok((Self::from_models_dir(models_dir, config)?, notes))
     }
 
@@ -323,6 +344,31 @@ impl Labeller {
         sensor_depth: Option<&DepthMap>,
         params: Option<&PipelineParams>,
     ) -> Result<Labelled, LabelError> {
+        let Self { config, depth, semantic, features, .. } = self;
+        Self::run_config(config, params.unwrap_or(&config.params), depth, semantic, features, rgb, sensor_depth)
+    }
+
+    /// Labels one photo with `config` instead of the labeller's own: its models must be loaded
+    /// ([`Labeller::load_also`]), else [`LabelError::NotLoaded`].
+    pub fn label_as(
+        &mut self,
+        config: &LabellerConfig,
+        rgb: &RgbImage,
+        sensor_depth: Option<&DepthMap>,
+    ) -> Result<Labelled, LabelError> {
+        Self::run_config(config, &config.params, &mut self.depth, &mut self.semantic, &mut self.features, rgb, sensor_depth)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_config(
+        config: &LabellerConfig,
+        params: &PipelineParams,
+        depth_models: &mut [(String, DepthModel)],
+        semantic_models: &mut [(String, SemanticPriorModel)],
+        feature_models: &mut [(String, FeatureModel)],
+        rgb: &RgbImage,
+        sensor_depth: Option<&DepthMap>,
+    ) -> Result<Labelled, LabelError> {
         let t_all = Instant::now();
         let mut t = StageTimings::default();
         let (w0, h0) = (rgb.width(), rgb.height());
@@ -331,18 +377,18 @@ impl Labeller {
                 return Err(LabelError::DepthSize { want_w: w0, want_h: h0, got_w: d.width(), got_h: d.height() });
             }
         }
-        let params = params.unwrap_or(&self.config.params).clone();
-        let s = (self.config.work_long_side.max(16) as f32 / w0.max(h0) as f32).min(1.0);
+        let s = (config.work_long_side.max(16) as f32 / w0.max(h0) as f32).min(1.0);
         let (w, h) = (((w0 as f32 * s).round() as usize).max(1), ((h0 as f32 * s).round() as usize).max(1));
         let t0 = Instant::now();
         let work = resize_rgb(rgb, w, h);
         t.resize_ms = ms(t0);
         let mut models = Vec::new();
         // Depth and the semantic prior are independent: run them concurrently when configured.
-        let flip = self.config.semantic_flip;
+        let flip = config.semantic_flip;
         let want_sem = params.mode == Mode::Geometric;
-        let depth_model = if sensor_depth.is_none() { self.depth.as_mut() } else { None };
-        let sem_model = if want_sem { self.semantic.as_mut() } else { None };
+        let depth_model = find(depth_models, "depth", &config.depth)?.filter(|_| sensor_depth.is_none());
+        let sem_model = find(semantic_models, "semantic prior", &config.semantic_prior)?.filter(|_| want_sem);
+        let feature_model = find(feature_models, "features", &config.features)?;
         let run_depth = |m: &mut DepthModel| -> Result<(DepthMap, f64, String), LabelError> {
             let t0 = Instant::now();
             let d = m.predict(&work)?;
@@ -362,7 +408,7 @@ impl Labeller {
             Ok((prob, ms(t0), m.handle().name().to_string()))
         };
         let (depth_out, sem_out) = match (depth_model, sem_model) {
-            (Some(dm), Some(sm)) if Self::runs_concurrently(&self.config) => std::thread::scope(|s| {
+            (Some(dm), Some(sm)) if Self::runs_concurrently(config) => std::thread::scope(|s| {
                 let job = s.spawn(|| run_depth(dm));
                 let sem = run_sem(sm);
                 let depth = job.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
@@ -393,7 +439,7 @@ impl Labeller {
             None => None,
         };
         let mut grids: Vec<CoreGrid> = Vec::new();
-        if let Some(m) = &mut self.features {
+        if let Some(m) = feature_model {
             let t0 = Instant::now();
             for g in m.predict(&work)? {
                 grids.push(CoreGrid::from_chw(g.c, g.h, g.w, &g.data).map_err(PipelineError::from)?);
@@ -402,7 +448,7 @@ impl Labeller {
             models.push(m.handle().name().to_string());
         }
         let grid_refs: Vec<&CoreGrid> = grids.iter().collect();
-        let intrinsics = Intrinsics::from_hfov(w, h, self.config.hfov_deg);
+        let intrinsics = Intrinsics::from_hfov(w, h, config.hfov_deg);
         let t0 = Instant::now();
         let input = PipelineInput {
             rgb: &work,
@@ -588,6 +634,41 @@ mod tests {
         assert_eq!(default_models(true, true), (DEFAULT_DEPTH, DEFAULT_SEMANTIC_PRIOR));
         assert_eq!(default_models(true, false).0, DEFAULT_DEPTH_WITHOUT_PRIOR);
         assert_eq!(default_models(false, true), (DEFAULT_DEPTH_WITHOUT_PRIOR, FLOAT_SEMANTIC_PRIOR));
+    }
+
+    #[test]
+    fn one_labeller_runs_several_configurations() {
+        if !crate::runtime::available_or_skip("one_labeller_runs_several_configurations") {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_depth_fixture(&dir.path().join("depth_fx"));
+        write_prior_fixture(&dir.path().join("prior_fx"));
+        write_depth_fixture(&dir.path().join("depth_fx2"));
+        let geo = LabellerConfig { depth: Some("depth_fx".into()), semantic_prior: Some("prior_fx".into()), ..Default::default() };
+        let paper = LabellerConfig {
+            depth: Some("depth_fx2".into()),
+            semantic_prior: None,
+            params: PipelineParams::paper(),
+            ..Default::default()
+        };
+        let s = render(&SceneParams { width: 96, height: 72, seed: 4, ..Default::default() });
+        let mut l = Labeller::from_models_dir(dir.path(), geo.clone()).unwrap();
+        // Not loaded yet: an error, and `loaded_part` says what would be left out.
+        assert!(matches!(l.label_as(&paper, &s.rgb, None), Err(LabelError::NotLoaded { role: "depth", .. })));
+        let (part, dropped) = l.loaded_part(&paper);
+        assert_eq!((part.depth, dropped), (None, vec![("depth", "depth_fx2".to_string())]));
+        l.load_also(dir.path(), &paper).unwrap();
+        l.load_also(dir.path(), &geo).unwrap();
+        assert_eq!(l.loaded(), ["depth_fx", "depth_fx2", "prior_fx"]);
+        // Each configuration runs its own models and gives what its own labeller gives.
+        let a = l.label_as(&paper, &s.rgb, None).unwrap();
+        assert_eq!(a.models, ["depth_fx2"]);
+        let own = Labeller::from_models_dir(dir.path(), paper.clone()).unwrap().label(&s.rgb, None).unwrap();
+        assert_eq!(a.mask, own.mask);
+        let b = l.label_as(&geo, &s.rgb, None).unwrap();
+        assert_eq!(b.models, ["depth_fx", "prior_fx"]);
+        assert_eq!(b.mask, l.label(&s.rgb, None).unwrap().mask);
     }
 
     #[test]

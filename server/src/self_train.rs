@@ -4,15 +4,17 @@
 //! self-training). No ground truth is read anywhere: the epoch is chosen by agreement with the
 //! automatic masks of a held-out share of the photos.
 //!
-//! It composes the `label` and `train` commands (their arguments are built and parsed by clap,
-//! so every check of those commands applies); work products go to `<out>/self-train/`.
+//! It composes the `label` step (a typed [`LabelRequest`] through the same policy as `label`
+//! and `serve`) and the `train` command (its arguments are built and parsed by clap, so every
+//! check of that command applies); work products go to `<out>/self-train/`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, FromArgMatches};
 
-use crate::commands::{self, LabelArgs};
+use crate::commands::{self, LabelIo};
+use freespace_server::policy::{LabelRequest, ModelChoice};
 use crate::train_cmd::{self, TrainArgs};
 
 /// `freespace self-train`.
@@ -27,10 +29,10 @@ pub struct SelfTrainArgs {
     /// Semantic-prior model for the first pass ("none": depth + features only).
     #[arg(long, default_value = "none")]
     semantic_prior: String,
-    /// Depth model for the first pass ("none" for RGB-only; default the float PyDNet++, the
-    /// labeller's choice without a semantic prior).
-    #[arg(long, default_value = freespace_server::label::DEFAULT_DEPTH_WITHOUT_PRIOR)]
-    depth_model: String,
+    /// Depth model for the first pass ("none" for RGB-only; default the policy's choice
+    /// without a semantic prior, the float PyDNet++).
+    #[arg(long)]
+    depth_model: Option<String>,
     /// Features model the head is trained on (a `cnn_map` model folder).
     #[arg(long, default_value = "efficientnet_lite0")]
     features: String,
@@ -93,19 +95,23 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
         common.extend(["--models".to_string(), s(m)]);
     }
 
-    // 1. Automatic masks (resumable: existing masks are kept).
+    // 1. Automatic masks (resumable: existing masks are kept), the default mode.
     eprintln!("self-train 1/3: labelling {} → {}", a.images.display(), pass1.display());
-    let mut argv = vec![
-        s(&a.images),
-        "--out".into(),
-        s(&pass1),
-        "--semantic-prior".into(),
-        a.semantic_prior.clone(),
-        "--depth-model".into(),
-        a.depth_model.clone(),
-    ];
-    argv.extend(common.clone());
-    let all_ok = commands::label(parse::<LabelArgs>("label", &argv)?)?;
+    let io = LabelIo {
+        images: vec![a.images.clone()],
+        out: pass1.clone(),
+        depth_dir: None,
+        overlays: None,
+        models_dir: a.models.clone().unwrap_or_else(freespace_server::models::default_models_dir),
+        jobs: 1,
+        force: false,
+    };
+    let req = LabelRequest {
+        semantic_prior: ModelChoice::from_arg(Some(&a.semantic_prior)),
+        depth: ModelChoice::from_arg(a.depth_model.as_deref()),
+        ..LabelRequest::default()
+    };
+    let all_ok = commands::run_label(&io, &req)?;
     if !all_ok {
         eprintln!("self-train: some photos could not be labelled; they are left out");
     }

@@ -166,21 +166,11 @@ pub fn label(
 /// Sensor depth: a 16-bit grayscale PNG in millimetres (0 = no reading).
 pub fn depth(bytes: &[u8], limits: DecodeLimits, size: (usize, usize)) -> Result<DepthMap, ApiError> {
     let img = decode("depth", bytes, limits)?;
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    match img {
-        DynamicImage::ImageLuma16(buf) => {
-            check_size("depth", w, h, size)?;
-            DepthMap::from_millimetres(w, h, buf.as_raw())
-                .map_err(|e| ApiError::unprocessable("bad_depth", e.to_string()))
-        }
-        other => Err(ApiError::unprocessable(
-            "bad_depth",
-            format!(
-                "depth must be a 16-bit grayscale PNG in millimetres, got {:?}",
-                other.color()
-            ),
-        )),
-    }
+    // The rule `freespace label --depth-dir` applies too.
+    let d = freespace_server::policy::sensor_depth(img)
+        .map_err(|e| ApiError::unprocessable("bad_depth", e.to_string()))?;
+    check_size("depth", d.width(), d.height(), size)?;
+    Ok(d)
 }
 
 fn png(w: usize, h: usize, data: &[u8], color: ExtendedColorType) -> Result<Vec<u8>, ApiError> {

@@ -37,7 +37,8 @@ pub struct SegmentForm {
     method: Option<Method>,
     /// k-means clusters, 2..=16 (`auto`).
     k: Option<u32>,
-    /// Pipeline mode for `auto`: `geometric` (default), `paper`, `tsutsui`.
+    /// Pipeline mode for `auto`: `geometric` (default; alias `default`), `paper`, `tsutsui`. Each
+    /// mode uses the models and parameters `freespace label --mode` uses (same masks).
     mode: Option<String>,
     /// Superpixel count, 16..=5000 (`auto`).
     superpixels: Option<u32>,
@@ -166,17 +167,8 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                     "superpixels" => f.superpixels = Some(parse("superpixels", &v, 16usize, 5000)?),
                     "label_ignore" => f.label_ignore = Some(parse("label_ignore", &v, 0u16, u16::MAX)?),
                     "mode" => {
-                        f.mode = Some(match v.as_str() {
-                            "geometric" => Mode::Geometric,
-                            "paper" => Mode::Paper,
-                            "tsutsui" => Mode::Tsutsui,
-                            _ => {
-                                return Err(ApiError::unprocessable(
-                                    "bad_field",
-                                    format!("mode must be 'geometric', 'paper' or 'tsutsui', got '{v}'"),
-                                ))
-                            }
-                        })
+                        // `Mode`'s own parser, as for `freespace label --mode`.
+                        f.mode = Some(v.parse::<Mode>().map_err(|e| ApiError::unprocessable("bad_field", format!("field 'mode': {e}")))?)
                     }
                     _ => {
                         f.include_depth = Some(match v.as_str() {

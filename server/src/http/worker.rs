@@ -1,5 +1,10 @@
 //! Inference workers: dedicated threads, each owning a [`Labeller`] and (when installed) a
 //! segmenter, fed by a bounded queue. A full queue is answered 503 at once.
+//!
+//! Each request's labeller configuration comes from [`Policy::resolve`], as for `freespace
+//! label`, so both give the same mask. A worker loads, at start-up, the models of every mode
+//! (one session per folder, shared between the modes: the default mode's depth and prior, the
+//! paper and Tsutsui modes' features), so any mode is served without loading anything.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
@@ -12,6 +17,7 @@ use freespace_core::image::{DepthScale, Mask};
 use freespace_core::metrics::confusion;
 use freespace_core::pipeline::Mode;
 use freespace_server::label::{LabelError, Labeller, LabellerConfig};
+use freespace_server::policy::{LabelRequest, Policy};
 use freespace_server::models::{self, Manifest, Role, SegmenterModel};
 use freespace_server::runtime::SessionConfig;
 use serde::Serialize;
@@ -247,40 +253,87 @@ impl Pool {
 
 struct Worker {
     labeller: Labeller,
+    policy: Policy,
+    /// ONNX Runtime threads per session.
+    threads: usize,
     segmenter: Option<SegmenterModel>,
     limits: DecodeLimits,
 }
 
-fn load(config: &PoolConfig) -> (Worker, Vec<String>, Vec<String>) {
-    // Workers already split the cores between them; within one, the models run in turn.
-    let lc = LabellerConfig {
-        threads: config.threads,
+/// The policy request of one `POST /segment` (method `auto`): the mode and overrides it sends,
+/// default models, sensor depth when it sends depth. Workers split the cores between them, so
+/// within one the models run in turn.
+fn label_request(job: &SegmentJob, threads: usize) -> LabelRequest {
+    LabelRequest {
+        mode: job.mode,
+        k: job.k,
+        superpixels: job.superpixels,
+        sensor_depth: job.depth.is_some(),
+        threads,
         concurrent_models: false,
-        ..Default::default()
-    };
-    let mut notes = Vec::new();
-    let labeller = match Labeller::from_models_dir_lenient(&config.models_dir, lc.clone()) {
-        Ok((l, n)) => {
-            notes.extend(n);
-            l
+        ..LabelRequest::default()
+    }
+}
+
+/// Loads, into one labeller, the models of every mode's default configuration (the geometric
+/// mode's first); returns it with the load notes (the geometric mode's, then the other modes'
+/// prefixed by their name).
+fn load_labeller(policy: &Policy, threads: usize) -> (Labeller, Vec<String>) {
+    let models_dir = policy.models_dir();
+    let mut notes: Vec<String> = Vec::new();
+    let mut configs: Vec<LabellerConfig> = Vec::new();
+    for mode in [Mode::Geometric, Mode::Paper, Mode::Tsutsui] {
+        let req = LabelRequest {
+            mode: Some(mode),
+            threads,
+            concurrent_models: false,
+            ..LabelRequest::default()
+        };
+        match policy.resolve(&req) {
+            Ok(r) => {
+                for n in r.notes {
+                    let n = if mode == Mode::Geometric { n } else { format!("mode {mode}: {n}") };
+                    if !notes.contains(&n) {
+                        notes.push(n);
+                    }
+                }
+                configs.push(r.config);
+            }
+            Err(e) => notes.push(format!("mode {mode}: {e}")),
         }
+    }
+    let bare = LabellerConfig {
+        depth: None,
+        semantic_prior: None,
+        features: None,
+        threads,
+        concurrent_models: false,
+        ..LabellerConfig::default()
+    };
+    let primary = configs.first().cloned().unwrap_or_else(|| bare.clone());
+    let mut labeller = match Labeller::from_models_dir(models_dir, primary) {
+        Ok(l) => l,
         Err(e) => {
             notes.push(format!("models could not be loaded ({e}); running without them"));
-            let bare = LabellerConfig {
-                depth: None,
-                semantic_prior: None,
-                features: None,
-                ..lc
-            };
             // A labeller without models opens no files, so this cannot fail.
-            Labeller::from_models_dir(&config.models_dir, bare).expect("a labeller without models needs no files")
+            return (
+                Labeller::from_models_dir(models_dir, bare).expect("a labeller without models needs no files"),
+                notes,
+            );
         }
     };
-    let mut loaded: Vec<String> = Vec::new();
-    let c = labeller.config();
-    for m in [&c.depth, &c.semantic_prior, &c.features].into_iter().flatten() {
-        loaded.push(m.clone());
+    for c in configs.iter().skip(1) {
+        if let Err(e) = labeller.load_also(models_dir, c) {
+            notes.push(format!("mode {}: a model could not be loaded ({e}); that mode runs without it", c.params.mode));
+        }
     }
+    (labeller, notes)
+}
+
+fn load(config: &PoolConfig) -> (Worker, Vec<String>, Vec<String>) {
+    let policy = Policy::scan(&config.models_dir);
+    let (labeller, mut notes) = load_labeller(&policy, config.threads);
+    let mut loaded: Vec<String> = labeller.loaded();
     let segmenter = config.segmenter.as_ref().and_then(|dir| {
         match SegmenterModel::open(dir, &SessionConfig::with_threads(config.threads)) {
             Ok(mut s) => {
@@ -296,6 +349,8 @@ fn load(config: &PoolConfig) -> (Worker, Vec<String>, Vec<String>) {
     (
         Worker {
             labeller,
+            policy,
+            threads: config.threads,
             segmenter,
             limits: config.limits,
         },
@@ -377,20 +432,15 @@ impl Worker {
         t.decode_ms = ms(t0);
         let (mask, depth, models, notes) = match job.method {
             Method::Auto => {
-                let mut params = self.labeller.config().params.clone();
-                if let Some(k) = job.k {
-                    params.kmeans.k = k;
-                }
-                if let Some(m) = job.mode {
-                    params.mode = m;
-                }
-                if let Some(n) = job.superpixels {
-                    params.dasp.target_count = Some(n);
-                    params.slic.target_count = n;
-                }
+                let resolved = self
+                    .policy
+                    .resolve(&label_request(job, self.threads))
+                    .map_err(|e| ApiError::unprocessable("bad_field", e.to_string()))?;
+                // Models that failed to load at start-up are left out (noted), as a degraded run.
+                let (lc, dropped) = self.labeller.loaded_part(&resolved.config);
                 let out = self
                     .labeller
-                    .label_with(&rgb, sensor.as_ref(), Some(&params))
+                    .label_as(&lc, &rgb, sensor.as_ref())
                     .map_err(label_error)?;
                 let st = out.timings;
                 (
@@ -408,7 +458,12 @@ impl Worker {
                     st.pipeline_ms,
                     st.upsample_ms,
                 );
-                (out.mask, out.depth, out.models, out.notes)
+                let mut notes: Vec<String> = dropped
+                    .into_iter()
+                    .map(|(role, name)| format!("{role} model '{name}' failed to load at start-up: ran without it"))
+                    .collect();
+                notes.extend(out.notes);
+                (out.mask, out.depth, out.models, notes)
             }
             Method::Model => {
                 let seg = self.segmenter.as_mut().ok_or_else(no_segmenter)?;
