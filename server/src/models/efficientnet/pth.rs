@@ -220,7 +220,11 @@ fn parse_legacy(bytes: &[u8]) -> Result<StateDict, String> {
     }
     let keys = match read_pickle(&mut r, "storage-keys")? {
         Object::List(keys) => keys,
-        other => return Err(format!("expected the list of storage keys, found {other:?}")),
+        other => {
+            return Err(format!(
+                "expected the list of storage keys, found {other:?}"
+            ))
+        }
     };
     let dtype_of: HashMap<&str, DType> = pending
         .iter()
@@ -311,16 +315,17 @@ fn gather_index(
     numel: usize,
 ) -> Result<Vec<usize>, String> {
     if shape.len() != stride.len() {
-        return Err(format!("shape {shape:?} and strides {stride:?} differ in rank"));
+        return Err(format!(
+            "shape {shape:?} and strides {stride:?} differ in rank"
+        ));
     }
     let count: usize = shape.iter().product();
     if count == 0 {
         return Ok(Vec::new());
     }
-    let last = shape
-        .iter()
-        .zip(stride)
-        .try_fold(offset, |acc, (&d, &s)| acc.checked_add((d - 1).checked_mul(s)?));
+    let last = shape.iter().zip(stride).try_fold(offset, |acc, (&d, &s)| {
+        acc.checked_add((d - 1).checked_mul(s)?)
+    });
     if last.is_none_or(|l| l >= numel) {
         return Err(format!(
             "shape {shape:?}, strides {stride:?} and offset {offset} reach past its storage of {numel} elements"
@@ -356,7 +361,9 @@ fn read_zip(path: &Path) -> Result<StateDict, String> {
             .map_err(|e| format!("tensor '{name}': {e}"))?
             .ok_or_else(|| format!("tensor '{name}' vanished"))?;
         let shape = t.dims().to_vec();
-        let flat = t.flatten_all().map_err(|e| format!("tensor '{name}': {e}"))?;
+        let flat = t
+            .flatten_all()
+            .map_err(|e| format!("tensor '{name}': {e}"))?;
         let values = match t.dtype() {
             DType::F32 | DType::F64 | DType::F16 | DType::BF16 => PthValues::F32(
                 flat.to_dtype(DType::F32)
@@ -427,7 +434,8 @@ impl Pickle {
     }
     fn global(&mut self, module: &str, name: &str) {
         self.0.push(b'c');
-        self.0.extend_from_slice(format!("{module}\n{name}\n").as_bytes());
+        self.0
+            .extend_from_slice(format!("{module}\n{name}\n").as_bytes());
     }
     fn str(&mut self, s: &str) {
         self.0.push(b'X');
@@ -493,7 +501,11 @@ pub fn write_legacy(
         if t.values.len() != numel {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
-                format!("tensor '{name}': {} values for shape {:?}", t.values.len(), t.shape),
+                format!(
+                    "tensor '{name}': {} values for shape {:?}",
+                    t.values.len(),
+                    t.shape
+                ),
             ));
         }
         let index = gather_index(&t.shape, &stride, 0, numel.max(1))

@@ -31,7 +31,11 @@ fn random_state_dict(seed: u64) -> StateDict {
             (0..n).map(|_| rng.range_f32(-0.1, 0.1)).collect()
         } else {
             let fan_in: usize = e.shape[1..].iter().product();
-            let gain = if e.name.contains("_project_conv") { 1.0 } else { 2.0 };
+            let gain = if e.name.contains("_project_conv") {
+                1.0
+            } else {
+                2.0
+            };
             let std = (gain / fan_in as f32).sqrt();
             (0..n).map(|_| rng.normal() * std).collect()
         };
@@ -92,7 +96,12 @@ fn conv_ref(x: &Map, w: &PthTensor, stride: usize, groups: usize) -> Map {
             }
         }
     }
-    Map { c: o, h: oh, w: ow, v }
+    Map {
+        c: o,
+        h: oh,
+        w: ow,
+        v,
+    }
 }
 
 /// Unfolded BatchNorm (inference), so that the reference also checks the folding.
@@ -131,7 +140,12 @@ fn forward_ref(sd: &StateDict, img: &Map) -> HashMap<String, Vec<f64>> {
             bn_ref(&mut x, sd, &format!("{p}._bn0"));
             relu6_ref(&mut x);
         }
-        x = conv_ref(&x, &sd[&format!("{p}._depthwise_conv.weight")], b.stride, b.hidden());
+        x = conv_ref(
+            &x,
+            &sd[&format!("{p}._depthwise_conv.weight")],
+            b.stride,
+            b.hidden(),
+        );
         bn_ref(&mut x, sd, &format!("{p}._bn1"));
         relu6_ref(&mut x);
         x = conv_ref(&x, &sd[&format!("{p}._project_conv.weight")], 1, 1);
@@ -175,7 +189,10 @@ fn run_ort(session: &mut ort::session::Session, w: usize, h: usize, data: &[f32]
     let mut m = HashMap::new();
     for (name, _) in output_shapes(w, h) {
         let (shape, v) = outs[name].try_extract_tensor::<f32>().expect("f32");
-        m.insert(name.to_string(), (shape.iter().copied().collect(), v.to_vec()));
+        m.insert(
+            name.to_string(),
+            (shape.iter().copied().collect(), v.to_vec()),
+        );
     }
     m
 }
@@ -201,8 +218,9 @@ fn built_graph_matches_a_reference_forward_pass_on_odd_and_even_sizes() {
     let sd = random_state_dict(11);
     let (model, stats) = build_from_state_dict(&sd).expect("build");
     assert_eq!(stats.convs, 1 + 15 + 16 + 16 + 1);
-    let mut s = crate::runtime::session_from_bytes(&model.to_bytes(), &SessionConfig::with_threads(1))
-        .expect("session");
+    let mut s =
+        crate::runtime::session_from_bytes(&model.to_bytes(), &SessionConfig::with_threads(1))
+            .expect("session");
     // 45×37 takes both parity branches of the stride-2 paddings (37 → 19 → 10 → 5 → 3).
     for (w, h, seed) in [(45usize, 37usize, 1u64), (34, 40, 2)] {
         let data = random_image(w, h, seed);
@@ -221,7 +239,10 @@ fn built_graph_matches_a_reference_forward_pass_on_odd_and_even_sizes() {
             let scale = rv.iter().fold(0.0f32, |m, x| m.max(x.abs()));
             let d = max_abs_diff(gv, &rv);
             eprintln!("{w}x{h} {name}: max |ORT - reference| = {d:.2e} (max |value| {scale:.2})");
-            assert!(scale > 0.1, "{name}: degenerate reference (max |value| {scale})");
+            assert!(
+                scale > 0.1,
+                "{name}: degenerate reference (max |value| {scale})"
+            );
             assert!(d <= 1e-3, "{name} at {w}x{h}: max abs diff {d}");
         }
     }
@@ -235,7 +256,12 @@ fn legacy_checkpoints_round_trip_in_both_storage_orders() {
     let m = PthTensor::f32(&[7, 6], (0..42).map(|_| rng.normal()).collect());
     let v = PthTensor::f32(&[9], (0..9).map(|i| i as f32).collect());
     let s = PthTensor::i64(&[], vec![123_456]);
-    let entries = [("a.kernel", &k), ("a.matrix", &m), ("b.vector", &v), ("b.count", &s)];
+    let entries = [
+        ("a.kernel", &k),
+        ("a.matrix", &m),
+        ("b.vector", &v),
+        ("b.count", &s),
+    ];
     for order in [StorageOrder::RowMajor, StorageOrder::TensorflowLike] {
         let path = tmp.path().join(format!("{order:?}.pth"));
         write_legacy(&path, &entries, order).expect("write");
@@ -257,7 +283,9 @@ fn the_full_state_dict_survives_a_checkpoint_and_builds_the_same_graph() {
     let back = read_state_dict(&path).expect("read");
     assert_eq!(back.len(), 296);
     assert!(back == sd, "state dict changed in the round trip");
-    let a = build_efficientnet_lite0(&path).expect("build from file").to_bytes();
+    let a = build_efficientnet_lite0(&path)
+        .expect("build from file")
+        .to_bytes();
     let b = build_from_state_dict(&sd).expect("build").0.to_bytes();
     assert!(a == b, "the graph built from the file differs");
 }
@@ -273,7 +301,10 @@ fn a_missing_key_is_named() {
             key: "_blocks.7._bn1.running_var".into()
         }
     );
-    assert!(e.to_string().contains("'_blocks.7._bn1.running_var'"), "{e}");
+    assert!(
+        e.to_string().contains("'_blocks.7._bn1.running_var'"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -286,7 +317,9 @@ fn a_wrong_shape_is_named_with_both_shapes() {
     let e = build_from_state_dict(&sd).expect_err("must fail");
     let t = e.to_string();
     assert!(
-        t.contains("'_blocks.3._depthwise_conv.weight'") && t.contains("[144, 1, 3, 3]") && t.contains("[144, 1, 5, 5]"),
+        t.contains("'_blocks.3._depthwise_conv.weight'")
+            && t.contains("[144, 1, 3, 3]")
+            && t.contains("[144, 1, 5, 5]"),
         "{t}"
     );
 }
@@ -306,21 +339,33 @@ fn wrong_dtypes_extra_keys_and_bad_variances_are_named() {
     let mut sd = random_state_dict(1);
     let mut var = vec![1.0f32; 240];
     var[17] = -0.5;
-    sd.insert("_blocks.5._bn0.running_var".into(), PthTensor::f32(&[240], var));
-    let t = build_from_state_dict(&sd).expect_err("variance").to_string();
-    assert!(t.contains("'_blocks.5._bn0.running_var'") && t.contains("channel 17"), "{t}");
+    sd.insert(
+        "_blocks.5._bn0.running_var".into(),
+        PthTensor::f32(&[240], var),
+    );
+    let t = build_from_state_dict(&sd)
+        .expect_err("variance")
+        .to_string();
+    assert!(
+        t.contains("'_blocks.5._bn0.running_var'") && t.contains("channel 17"),
+        "{t}"
+    );
 }
 
 #[test]
 fn unreadable_checkpoints_name_the_file() {
     let tmp = tempfile::tempdir().expect("tmp");
     let missing = tmp.path().join("none.pth");
-    let t = build_efficientnet_lite0(&missing).expect_err("missing").to_string();
+    let t = build_efficientnet_lite0(&missing)
+        .expect_err("missing")
+        .to_string();
     assert!(t.contains("none.pth") && t.contains("pip download"), "{t}");
 
     let garbage = tmp.path().join("garbage.pth");
     std::fs::write(&garbage, b"not a checkpoint at all").expect("write");
-    let t = build_efficientnet_lite0(&garbage).expect_err("garbage").to_string();
+    let t = build_efficientnet_lite0(&garbage)
+        .expect_err("garbage")
+        .to_string();
     assert!(t.contains("garbage.pth") && t.contains("magic"), "{t}");
 
     // A checkpoint cut inside its storages.
@@ -335,7 +380,9 @@ fn unreadable_checkpoints_name_the_file() {
     assert!(t.contains("cut.pth") && t.contains("file ends"), "{t}");
     // ... and one cut inside its pickles.
     std::fs::write(&cut, &bytes[..5000]).expect("write");
-    let t = build_efficientnet_lite0(&cut).expect_err("cut pickle").to_string();
+    let t = build_efficientnet_lite0(&cut)
+        .expect_err("cut pickle")
+        .to_string();
     assert!(t.contains("cut.pth"), "{t}");
 }
 
@@ -348,17 +395,24 @@ fn install_builds_once_and_rebuilds_when_the_checkpoint_is_newer() {
     write_legacy(&pth, &entries, StorageOrder::TensorflowLike).expect("write");
     let out = tmp.path().join("models").join(FOLDER);
     let line = install_efficientnet_lite0(&pth, &out, false).expect("install");
-    assert!(line.contains("wrote") && line.contains("NOT the wheel's"), "{line}");
+    assert!(
+        line.contains("wrote") && line.contains("NOT the wheel's"),
+        "{line}"
+    );
     let manifest = Manifest::load(&out).expect("manifest");
     assert_eq!(manifest, presets::efficientnet_lite0());
     let model = OnnxModel::load(&out.join("model.onnx")).expect("model");
     let outputs: Vec<String> = model.outputs().into_iter().map(|o| o.name).collect();
     assert_eq!(outputs, ["feat_s8", "feat_s16", "feat_s32", "logits"]);
-    let written = std::fs::metadata(out.join("model.onnx")).and_then(|m| m.modified()).expect("mtime");
+    let written = std::fs::metadata(out.join("model.onnx"))
+        .and_then(|m| m.modified())
+        .expect("mtime");
 
     let line = install_efficientnet_lite0(&pth, &out, false).expect("again");
     assert!(line.contains("up to date"), "{line}");
-    let again = std::fs::metadata(out.join("model.onnx")).and_then(|m| m.modified()).expect("mtime");
+    let again = std::fs::metadata(out.join("model.onnx"))
+        .and_then(|m| m.modified())
+        .expect("mtime");
     assert_eq!(written, again, "an up-to-date folder was rewritten");
 
     let later = written + std::time::Duration::from_secs(10);
@@ -373,7 +427,9 @@ fn install_builds_once_and_rebuilds_when_the_checkpoint_is_newer() {
 
 /// `<repo>/../shared/models/efficientnet_lite0_features.onnx`.
 fn shared_export() -> PathBuf {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("repo");
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("repo");
     let root = repo.parent().unwrap_or(repo);
     root.join("shared/models/efficientnet_lite0_features.onnx")
 }
@@ -382,7 +438,11 @@ fn shared_export() -> PathBuf {
 fn wheel_checkpoint() -> PathBuf {
     match std::env::var_os("FREESPACE_EFFNET_PTH").filter(|v| !v.is_empty()) {
         Some(p) => PathBuf::from(p),
-        None => cached_pth(Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("repo")),
+        None => cached_pth(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .parent()
+                .expect("repo"),
+        ),
     }
 }
 
@@ -392,7 +452,11 @@ fn scene_tensor(w: usize, h: usize, seed: u64) -> Vec<f32> {
         width: w,
         height: h,
         seed,
-        kind: if seed % 2 == 0 { SceneKind::Corridor } else { SceneKind::Room },
+        kind: if seed % 2 == 0 {
+            SceneKind::Corridor
+        } else {
+            SceneKind::Room
+        },
         ..SceneParams::default()
     })
     .rgb;
@@ -412,7 +476,10 @@ fn scene_tensor(w: usize, h: usize, seed: u64) -> Vec<f32> {
 fn the_wheel_checkpoint_has_the_lite0_state_dict() {
     let pth = wheel_checkpoint();
     if !pth.is_file() {
-        eprintln!("SKIP the_wheel_checkpoint_has_the_lite0_state_dict: no {} (set FREESPACE_EFFNET_PTH)", pth.display());
+        eprintln!(
+            "SKIP the_wheel_checkpoint_has_the_lite0_state_dict: no {} (set FREESPACE_EFFNET_PTH)",
+            pth.display()
+        );
         return;
     }
     let sd = read_state_dict(&pth).expect("read");
