@@ -319,7 +319,13 @@ fn gather_index(
             "shape {shape:?} and strides {stride:?} differ in rank"
         ));
     }
-    let count: usize = shape.iter().product();
+    // More elements than the storage holds would need overlapping (e.g. zero) strides, which
+    // no checkpoint of parameters has; refusing them bounds the copy by the file size.
+    let count = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .filter(|&c| c <= numel)
+        .ok_or_else(|| format!("shape {shape:?} has more elements than its storage of {numel}"))?;
     if count == 0 {
         return Ok(Vec::new());
     }
@@ -498,6 +504,19 @@ pub fn write_legacy(
             s *= t.shape[a];
         }
         let numel: usize = t.shape.iter().product();
+        if t.shape
+            .iter()
+            .chain([&numel])
+            .any(|&d| d > i32::MAX as usize)
+        {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!(
+                    "tensor '{name}': shape {:?} does not fit pickle BININT",
+                    t.shape
+                ),
+            ));
+        }
         if t.values.len() != numel {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
