@@ -981,4 +981,49 @@ mod tests {
         let dir = tmp.path().join("segformer_b0_ade");
         assert!(!dir.join("model.onnx").exists() && !dir.join("model.onnx.part").exists());
     }
+
+    /// `models install` on an empty models directory with a reachable hub fetches the default
+    /// depth and semantic-prior models, the lenient labeller then uses them, and a second run
+    /// fetches nothing.
+    #[test]
+    fn install_fills_the_default_roles_from_the_hub() {
+        let depth = crate::onnx::fixtures::depth("pixel_values", "predicted_depth", -1.0, 300.0).to_bytes();
+        let seg = fixture_bytes();
+        let mut files = HashMap::new();
+        for (key, bytes) in [
+            ("onnx-community/depth-anything-v2-small/onnx/model.onnx", depth),
+            ("Xenova/segformer-b0-finetuned-ade-512-512/onnx/model.onnx", seg),
+        ] {
+            files.insert(key.to_string(), Served { etag: Some(sha(&bytes)), bytes, truncate_first: 0 });
+        }
+        let hub = serve(files);
+        let tmp = tempfile::tempdir().expect("tmp");
+        let opts = crate::install::InstallOptions {
+            models_dir: tmp.path().to_path_buf(),
+            hub: Some(crate::install::HubOptions {
+                endpoint: hub.endpoint.clone(),
+                timeout: std::time::Duration::from_secs(3),
+            }),
+            ..Default::default()
+        };
+        let r = crate::install::install(&opts, &mut |_| {}).expect("install");
+        assert_eq!(r.roles.depth.as_deref(), Some("depth_anything_v2_small"), "{:?}", r.steps);
+        assert_eq!(r.roles.semantic_prior.as_deref(), Some("segformer_b0_ade"));
+        assert!(r.warning().is_none());
+        let hub_lines = &r.steps[1].1;
+        assert!(hub_lines.iter().all(|l| l.contains("(verified)")), "{hub_lines:?}");
+        let n = hub.requests.lock().expect("log").len();
+        let again = crate::install::install(&opts, &mut |_| {}).expect("again");
+        assert!(again.steps[1].1[0].contains("already installed"), "{:?}", again.steps[1]);
+        assert_eq!(hub.requests.lock().expect("log").len(), n, "second run fetched again");
+        if crate::runtime::available_or_skip("install_fills_the_default_roles_from_the_hub") {
+            let cfg = crate::label::LabellerConfig { threads: 1, ..Default::default() };
+            let (mut l, notes) = crate::label::Labeller::from_models_dir_lenient(tmp.path(), cfg).expect("labeller");
+            assert!(notes.iter().any(|n| n.contains("depth_anything_v2_small")), "{notes:?}");
+            let img = freespace_core::image::RgbImage::new(96, 64);
+            let out = l.label(&img, None).expect("label");
+            assert!(out.models.iter().any(|m| m.contains("depth_anything_v2_small")), "{:?}", out.models);
+            assert!(out.models.iter().any(|m| m.contains("segformer_b0_ade")), "{:?}", out.models);
+        }
+    }
 }

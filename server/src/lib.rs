@@ -6,6 +6,7 @@ pub mod batch;
 pub mod eval;
 pub mod export;
 pub mod hub;
+pub mod install;
 pub mod label;
 pub mod models;
 pub mod onnx;

@@ -78,7 +78,7 @@ pub struct RoleModels {
 }
 
 /// A role that the default pipeline needs and nothing installed fills.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
 pub struct MissingRole {
     /// The role (`depth`, `semantic prior`).
     pub role: &'static str,
@@ -120,13 +120,13 @@ impl RoleModels {
         if self.depth.is_none() {
             out.push(MissingRole {
                 role: "depth",
-                effect: "no ground plane or depth cue: free space from colour and location only",
+                effect: "no ground plane; free space from colour, location and the prior only",
             });
         }
         if self.semantic_prior.is_none() {
             out.push(MissingRole {
                 role: "semantic prior",
-                effect: "no pretrained floor prior (hospital mean IoU 0.70 with depth, 0.27 without)",
+                effect: "no pretrained floor prior; hospital mean IoU 0.70 with depth and EfficientNet-Lite0, 0.27 without depth",
             });
         }
         out
@@ -138,11 +138,11 @@ impl RoleModels {
         if missing.is_empty() {
             return None;
         }
-        let roles: Vec<String> = missing.iter().map(|m| format!("{} ({})", m.role, m.effect)).collect();
+        let roles: Vec<String> = missing.iter().map(|m| format!("no {} model ({})", m.role, m.effect)).collect();
         Some(format!(
-            "degraded pipeline: no model for {} in {}. Fill them with: {FILL_COMMAND}",
-            roles.join("; "),
-            models_dir.display()
+            "degraded pipeline in {}: {}. Fill them with: {FILL_COMMAND}",
+            models_dir.display(),
+            roles.join("; ")
         ))
     }
 

@@ -1130,15 +1130,19 @@ pub fn default_models_dir() -> PathBuf {
     if let Some(v) = std::env::var_os("FREESPACE_MODELS").filter(|v| !v.is_empty()) {
         return PathBuf::from(v);
     }
+    repo_root().map_or_else(|| PathBuf::from("models"), |r| r.join("models"))
+}
+
+/// The repository checkout this runs from: the first ancestor of the current directory, then
+/// of the executable, holding `Cargo.toml` and `scripts/setup.sh`.
+pub fn repo_root() -> Option<PathBuf> {
     let starts = [std::env::current_dir().ok(), std::env::current_exe().ok()];
-    for start in starts.iter().flatten() {
-        for anc in start.ancestors() {
-            if anc.join("scripts/setup.sh").is_file() && anc.join("Cargo.toml").is_file() {
-                return anc.join("models");
-            }
-        }
-    }
-    PathBuf::from("models")
+    starts
+        .iter()
+        .flatten()
+        .flat_map(|s| s.ancestors())
+        .find(|a| a.join("scripts/setup.sh").is_file() && a.join("Cargo.toml").is_file())
+        .map(Path::to_path_buf)
 }
 
 #[cfg(test)]
