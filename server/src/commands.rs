@@ -113,6 +113,11 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         None => Some(freespace_server::label::default_semantic_prior().to_string()),
     };
     let models_dir = a.models.clone().unwrap_or_else(models::default_models_dir);
+    if a.depth_model.is_none() && a.semantic_prior.is_none() && a.depth_dir.is_none() {
+        if let Some(w) = freespace_server::policy::RoleModels::installed(&models_dir).warning(&models_dir) {
+            eprintln!("warning: {w}");
+        }
+    }
     let features = match (&a.features, a.mode) {
         (Some(f), _) => none_or(f),
         // Without a semantic prior the default mode learns the floor's appearance per photo.

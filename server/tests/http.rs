@@ -942,3 +942,38 @@ fn write_fixture_segmenter_dir() {
         .expect("set FREESPACE_FIXTURE_DIR");
     write_fixture_segmenter(&dir);
 }
+
+/// Without depth and semantic-prior models `serve` warns on stderr at start (with the command
+/// that fills them) and `/readyz` stays 200 but says `degraded` with the missing roles.
+#[test]
+fn readyz_reports_a_degraded_pipeline_and_serve_warns() {
+    let models = empty_models();
+    let out = Command::new(env!("CARGO_BIN_EXE_freespace"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--workers", "1", "--models"])
+        .arg(models.path())
+        .env("RUST_LOG", "off")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start");
+    let mut child = out;
+    let mut err = child.stderr.take().expect("stderr");
+    let mut text = Vec::new();
+    let mut b = [0u8; 1];
+    while err.read(&mut b).map(|n| n == 1).unwrap_or(false) && b[0] != b'\n' {
+        text.push(b[0]);
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    let line = String::from_utf8_lossy(&text).to_string();
+    assert!(line.starts_with("warning: degraded pipeline"), "{line}");
+    assert!(line.contains("depth") && line.contains("semantic prior") && line.contains("freespace models install"), "{line}");
+
+    let s = start(models, &["--workers", "1"]);
+    let (code, body) = get(&s, "/readyz");
+    let ready: Value = serde_json::from_slice(&body).expect("readyz json");
+    assert_eq!(code, 200, "{ready}");
+    assert_eq!(ready["degraded"], true, "{ready}");
+    let roles: Vec<&str> = ready["missing_roles"].as_array().expect("array").iter().filter_map(|r| r["role"].as_str()).collect();
+    assert_eq!(roles, ["depth", "semantic prior"], "{ready}");
+}

@@ -97,6 +97,8 @@ pub struct AppState {
     pub config: ServeConfig,
     /// Name of the installed segmenter, if any.
     pub segmenter: Option<String>,
+    /// Roles of the default pipeline that no installed model fills (see [`Ready::degraded`]).
+    pub missing_roles: Vec<freespace_server::policy::MissingRole>,
 }
 
 /// The request id, in the request's extensions.
@@ -145,6 +147,11 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         .as_deref()
         .and_then(Path::file_name)
         .map(|n| n.to_string_lossy().into_owned());
+    let roles = freespace_server::policy::RoleModels::installed(&config.models_dir);
+    let missing_roles = roles.missing();
+    if let Some(w) = roles.warning(&config.models_dir) {
+        eprintln!("warning: {w}");
+    }
     let pool = Pool::start(
         PoolConfig {
             models_dir: config.models_dir.clone(),
@@ -163,6 +170,7 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         metrics,
         config,
         segmenter,
+        missing_roles,
     }))
 }
 
@@ -260,6 +268,12 @@ pub struct Ready {
     pub notes: Vec<String>,
     /// Segmenter for `method=model`, if installed.
     pub segmenter: Option<String>,
+    /// `true` when depth or the semantic prior has no model, so `method=auto` runs a weaker
+    /// pipeline. Readiness stays 200: the server works, only less well (`missing_roles` says
+    /// what is missing and `freespace models install` fills it).
+    pub degraded: bool,
+    /// The missing roles and what the labeller does without each.
+    pub missing_roles: Vec<freespace_server::policy::MissingRole>,
 }
 
 /// Readiness: 200 once every worker has loaded its models, else 503.
@@ -275,6 +289,8 @@ async fn readyz(State(st): State<Arc<AppState>>) -> Response {
         models,
         notes,
         segmenter: st.segmenter.clone(),
+        degraded: !st.missing_roles.is_empty(),
+        missing_roles: st.missing_roles.clone(),
     };
     let code = if ready {
         StatusCode::OK
