@@ -1,15 +1,27 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI and the Dockerfile's test stage run it:
-#   1. scripts/setup.sh (idempotent: ONNX Runtime, models, release build);
+#   1. scripts/setup.sh (idempotent: ONNX Runtime, release build, models);
 #   2. test-only tools: the wasm32 target, the Python `rosbags` writer for robot-log fixtures;
-#   3. `cargo test --workspace --release` (reuses the release build) and the wasm32 build.
-# Extra arguments go to setup.sh (e.g. --models DIR, --from DIR).
+#   3. `cargo test --workspace --release` (reuses the release build) and the wasm32 build;
+#   4. the headless-Chromium end-to-end test of the browser demo (FREESPACE_SKIP_BROWSER=1 skips it);
+#   5. a summary: what ran, what was skipped and why (tests that need data or models that are not
+#      there skip with a `SKIP` line instead of failing), closing with `summary: N passed, N failed`.
+# Extra arguments go to setup.sh (e.g. --models DIR, --from DIR, --no-from, --offline); the models
+# directory chosen there is exported as FREESPACE_MODELS for the tests and the e2e server.
 set -euo pipefail
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 PYTHON="${PYTHON:-python3}"
 cd "$REPO"
 
+MODELS="${FREESPACE_MODELS:-$REPO/models}"
+args=("$@")
+for ((i = 0; i < ${#args[@]}; i++)); do
+    if [[ "${args[$i]}" == "--models" && $((i + 1)) -lt ${#args[@]} ]]; then MODELS="${args[$((i + 1))]}"; fi
+done
+
 "$REPO/scripts/setup.sh" "$@"
+mkdir -p "$MODELS"
+export FREESPACE_MODELS="$(cd "$MODELS" && pwd)"
 
 if command -v rustup >/dev/null 2>&1 && ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
     echo "test.sh: adding the wasm32-unknown-unknown target"
@@ -20,19 +32,27 @@ if ! "$PYTHON" -c "import rosbags, PIL" >/dev/null 2>&1; then
     "$PYTHON" -m pip install --quiet "rosbags==0.11.9" pillow
 fi
 
+LOG_DIR="$REPO/target/test-logs"
+mkdir -p "$LOG_DIR"
+CARGO_LOG="$LOG_DIR/cargo-test.log"
+
 # Tests that need ONNX Runtime fail (instead of skipping) once set-up has provided it.
 export FREESPACE_REQUIRE_ORT=1
-echo "test.sh: cargo test --workspace --release"
-cargo test --workspace --release
+echo "test.sh: cargo test --workspace --release (models: $FREESPACE_MODELS; full log: $CARGO_LOG)"
+# --show-output prints what passing tests wrote, so each test's `SKIP name: why` line reaches the log.
+status=0
+cargo test --workspace --release -- --show-output 2>&1 | tee "$CARGO_LOG" \
+    | grep -v -E '^(---- .* stdout ----|successes:|    [A-Za-z0-9_:]+)$' || status=$?
+[[ $status -eq 0 ]] || { echo "test.sh: cargo test failed (exit $status)"; exit "$status"; }
 echo "test.sh: wasm32 build of the browser bindings"
 cargo build -p freespace-wasm --target wasm32-unknown-unknown --release
 
-# >>> HTTP server + browser demo (issue 4): wasm-bindgen-cli, Debian chromium, playwright-core,
+# >>> HTTP server + browser demo: wasm-bindgen-cli (setup.sh), Debian chromium, playwright-core,
 # then the browser end-to-end test (tests/browser/e2e.mjs: upload a generated scene with its
-# label, wait for the overlay, compare the IoU shown with the API's, save screenshots to
-# tests/browser/out/). FREESPACE_SKIP_BROWSER=1 skips this block.
+# label and sensor depth, wait for the overlay, compare the IoU shown with the API's, check that
+# DASP ran in the browser, save screenshots to tests/browser/out/).
+BROWSER="skipped (FREESPACE_SKIP_BROWSER=1)"
 if [[ "${FREESPACE_SKIP_BROWSER:-0}" != "1" ]]; then
-    # setup.sh installed wasm-bindgen-cli and built web/pkg.
     if [[ ! -x /usr/bin/chromium ]]; then
         echo "test.sh: installing Debian chromium"
         apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver
@@ -43,7 +63,22 @@ if [[ "${FREESPACE_SKIP_BROWSER:-0}" != "1" ]]; then
     fi
     echo "test.sh: browser end-to-end test"
     node "$REPO/tests/browser/e2e.mjs"
-    echo "test.sh: browser end-to-end test passed"
+    BROWSER="passed"
 fi
 # <<< HTTP server + browser demo
-echo "test.sh: all tests passed"
+
+# Summary from the cargo log: libtest's result lines, and the SKIP lines tests print.
+read -r passed failed ignored < <(awk '/^test result:/ {
+        for (i = 1; i <= NF; i++) {
+            if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i; if ($(i+1) ~ /^ignored/) g += $i
+        }
+    } END { print p + 0, f + 0, g + 0 }' "$CARGO_LOG")
+skips="$(grep -E '^SKIP(PED)?[ :]' "$CARGO_LOG" | sort -u || true)"
+nskip=0
+[[ -n "$skips" ]] && nskip="$(printf '%s\n' "$skips" | wc -l)"
+echo "test.sh: ran cargo tests ($passed passed, $ignored ignored by design), the wasm32 build, browser e2e $BROWSER; models: $(ls "$FREESPACE_MODELS" 2>/dev/null | tr '\n' ' ')"
+if [[ $nskip -gt 0 ]]; then
+    echo "test.sh: $nskip tests skipped their checks (they passed without running them), and why:"
+    printf '%s\n' "$skips" | sed 's/^/  /'
+fi
+echo "summary: $passed passed, $failed failed, $nskip skipped"

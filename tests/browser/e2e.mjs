@@ -2,11 +2,15 @@
 // chromium driven by playwright-core:
 //   1. writes a generated 640x480 scene + its label (cargo test ... write_browser_fixture);
 //   2. starts the server on a free port (default models), waits for /readyz;
-//   3. POSTs the fixture to /segment directly (the reference IoU);
+//   3. POSTs the fixture (photo, label, 16-bit sensor depth) to /segment directly (the
+//      reference IoU); the sensor depth makes the test independent of installed models: with
+//      none at all the server still returns depth and the page runs DASP on it;
 //   4. uploads the same files in the page, waits for the overlay, checks that the IoU shown
-//      equals the API's, moves a post-processing slider (WASM), checks an error message;
+//      equals the API's and that DASP ran in the browser (WASM), moves a post-processing
+//      slider (WASM), checks an error message;
 //   5. saves screenshots (desktop and phone-sized) to tests/browser/out/.
-// Usage: node tests/browser/e2e.mjs   (env: FREESPACE_BIN, CHROMIUM, FREESPACE_MODELS)
+// Usage: node tests/browser/e2e.mjs   (env: FREESPACE_BIN, CHROMIUM, FREESPACE_MODELS — the
+// server's models directory, as `scripts/test.sh --models DIR` exports it)
 import { spawn, execFileSync } from "node:child_process";
 import { mkdtempSync, readFileSync, mkdirSync, rmSync } from "node:fs";
 import { tmpdir } from "node:os";
@@ -42,8 +46,11 @@ async function main() {
     cwd: repo, env: { ...process.env, FREESPACE_FIXTURE_DIR: fixtures }, stdio: ["ignore", "ignore", "inherit"],
   });
   const photoPath = path.join(fixtures, "room.png"), labelPath = path.join(fixtures, "room_label.png");
+  const depthPath = path.join(fixtures, "room_depth.png");
 
-  server = spawn(bin, ["serve", "--addr", "127.0.0.1:0", "--workers", "1"], { cwd: repo, stdio: ["ignore", "pipe", "inherit"], env: { ...process.env, RUST_LOG: "warn" } });
+  const models = process.env.FREESPACE_MODELS ? ["--models", process.env.FREESPACE_MODELS] : [];
+  log(`models: ${process.env.FREESPACE_MODELS || "(the server's default, <repo>/models)"}`);
+  server = spawn(bin, ["serve", "--addr", "127.0.0.1:0", "--workers", "1", ...models], { cwd: repo, stdio: ["ignore", "pipe", "inherit"], env: { ...process.env, RUST_LOG: "warn" } });
   const base = await new Promise((resolve, reject) => {
     let buf = "";
     server.stdout.on("data", (d) => {
@@ -63,6 +70,7 @@ async function main() {
   const fd = new FormData();
   fd.append("image", new Blob([readFileSync(photoPath)], { type: "image/png" }), "room.png");
   fd.append("label", new Blob([readFileSync(labelPath)], { type: "image/png" }), "room_label.png");
+  fd.append("depth", new Blob([readFileSync(depthPath)], { type: "image/png" }), "room_depth.png");
   fd.append("method", "auto");
   const api = await (await fetch(`${base}/segment`, { method: "POST", body: fd })).json();
   check(api.metrics && typeof api.metrics.iou === "number", `API answer without metrics: ${JSON.stringify(api).slice(0, 300)}`);
@@ -85,6 +93,7 @@ async function main() {
 
   await page.setInputFiles("#photo", photoPath);
   await page.setInputFiles("#label", labelPath);
+  await page.setInputFiles("#depth", depthPath);
   await page.click("#run");
   await page.waitForSelector('.card[data-ready="1"]', { timeout: 120_000 });
   const shown = await page.$eval(".iou-api", (e) => ({ text: e.textContent, full: e.dataset.iou }));
@@ -106,6 +115,7 @@ async function main() {
   // An upload that is not an image: the page shows the server's message.
   await page.setInputFiles("#photo", { name: "notes.png", mimeType: "image/png", buffer: Buffer.from("not an image at all") });
   await page.setInputFiles("#label", []);
+  await page.setInputFiles("#depth", []);
   await page.click("#run");
   await page.waitForSelector("#error:not([hidden])", { timeout: 30_000 });
   const err = await page.$eval("#error", (e) => e.textContent);
