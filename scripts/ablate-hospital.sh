@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Reproduces the README's ablation / mode / k tables on ../shared/data/hospital with the
+# Reproduces the ablation / mode / k tables of docs/results.md on ../shared/data/hospital with the
 # development probe (server/examples/probe.rs): model outputs are cached at the 512 px working
 # resolution in $CACHE (first run ~2 min), then each configuration is scored in seconds.
 #   scripts/ablate-hospital.sh [DATA_DIR] [CACHE_DIR]

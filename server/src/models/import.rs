@@ -14,7 +14,7 @@
 //!
 //! The default labeller's two models, PyDNet++ and DeepLabV3, are then quantised to int8 into
 //! `<folder>_int8` ([`super::quantize`], calibrated on [`CALIBRATION_SCENES`] procedural
-//! scenes): about 2.2× faster, same mean IoU on hospital (README, "int8").
+//! scenes): about 2.2× faster, same mean IoU on hospital (docs/performance.md, "int8 models").
 //!
 //! A destination that is newer than its source and already has the edits is left alone, so a
 //! second import is quick.

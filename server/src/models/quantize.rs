@@ -11,7 +11,7 @@
 //!
 //! The float graph first goes through ONNX Runtime's basic optimisations (batch-norm and
 //! `Mul`/`Add` folded into convolutions) so every folded convolution gets one set of scales.
-//! On AVX-512 VNNI cores this makes PyDNet++ and DeepLabV3 about 2.2× faster (README, "int8").
+//! On AVX-512 VNNI cores this makes PyDNet++ and DeepLabV3 about 2.2× faster (docs/performance.md, "int8 models").
 
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
