@@ -145,7 +145,8 @@ pub fn label_batch(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<BatchLog, LabelError> {
     let jobs = opts.jobs.clamp(1, opts.images.len().max(1));
-    let Resolved { mut config, notes } = resolved;
+    let Resolved { mut config, mut notes, warning } = resolved;
+    notes.extend(warning);
     if config.threads == 0 && jobs > 1 {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         config.threads = (cores / jobs).max(1);
@@ -206,7 +207,7 @@ mod tests {
             jobs: 2,
         };
         let cfg = LabellerConfig { depth: None, semantic_prior: None, features: None, ..Default::default() };
-        let cfg = Resolved { config: cfg, notes: vec![] };
+        let cfg = Resolved { config: cfg, notes: vec![], warning: None };
         let models = tempfile::tempdir().unwrap();
         let log = label_batch(models.path(), cfg.clone(), &opts, &|_, _| {}).unwrap();
         assert_eq!(log.images.len(), 4);

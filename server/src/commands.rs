@@ -151,6 +151,9 @@ pub fn label(a: LabelArgs) -> Result<bool> {
 pub fn run_label(io: &LabelIo, req: &LabelRequest) -> Result<bool> {
     let req = LabelRequest { sensor_depth: io.depth_dir.is_some(), ..req.clone() };
     let resolved = labeller_config(&io.models_dir, &req)?;
+    if let Some(w) = &resolved.warning {
+        eprintln!("warning: {w}");
+    }
     let images = collect_images(&io.images).context("listing the input photos")?;
     if images.is_empty() {
         bail!("no PNG or JPEG photos found in {:?}", io.images);

@@ -100,7 +100,7 @@ pub struct RoleModels {
 }
 
 /// A role that the default pipeline needs and nothing installed fills.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, utoipa::ToSchema)]
 pub struct MissingRole {
     /// The role (`depth`, `semantic prior`).
     pub role: &'static str,
@@ -142,13 +142,13 @@ impl RoleModels {
         if self.depth.is_none() {
             out.push(MissingRole {
                 role: "depth",
-                effect: "no ground plane or depth cue: free space from colour and location only",
+                effect: "no ground plane; free space from colour, location and the prior only",
             });
         }
         if self.semantic_prior.is_none() {
             out.push(MissingRole {
                 role: "semantic prior",
-                effect: "no pretrained floor prior (hospital mean IoU 0.70 with depth, 0.27 without)",
+                effect: "no pretrained floor prior; hospital mean IoU 0.70 with depth and EfficientNet-Lite0, 0.27 without depth",
             });
         }
         out
@@ -160,11 +160,11 @@ impl RoleModels {
         if missing.is_empty() {
             return None;
         }
-        let roles: Vec<String> = missing.iter().map(|m| format!("{} ({})", m.role, m.effect)).collect();
+        let roles: Vec<String> = missing.iter().map(|m| format!("no {} model ({})", m.role, m.effect)).collect();
         Some(format!(
-            "degraded pipeline: no model for {} in {}. Fill them with: {FILL_COMMAND}",
-            roles.join("; "),
-            models_dir.display()
+            "degraded pipeline in {}: {}. Fill them with: {FILL_COMMAND}",
+            models_dir.display(),
+            roles.join("; ")
         ))
     }
 
@@ -277,6 +277,9 @@ pub struct Resolved {
     pub config: LabellerConfig,
     /// Fallbacks and defaults worth telling the user (missing models, ignored choices).
     pub notes: Vec<String>,
+    /// [`RoleModels::warning`] when the default mode asked for the default depth or prior and
+    /// nothing installed fills it (front ends print it at start).
+    pub warning: Option<String>,
 }
 
 /// The pipeline parameters a mode starts from.
@@ -531,24 +534,17 @@ impl Policy {
             }
         };
 
-        // Roles the geometric mode's defaults need and nothing installed fills.
+        // Roles the geometric mode's defaults need and nothing installed fills (a role the
+        // request fills otherwise — `none`, a named model, sensor depth — counts as filled).
+        let mut warning = None;
         if mode == Mode::Geometric {
-            let missing: Vec<String> = [
-                (req.semantic_prior == ModelChoice::Default && prior.is_none(), "semantic prior"),
-                (req.depth == ModelChoice::Default && !req.sensor_depth && depth.is_none(), "depth"),
-            ]
-            .into_iter()
-            .filter(|(m, _)| *m)
-            .filter_map(|(_, role)| {
-                RoleModels::default().missing().into_iter().find(|m| m.role == role).map(|m| format!("{} ({})", m.role, m.effect))
-            })
-            .collect();
-            if !missing.is_empty() {
-                notes.push(format!(
-                    "degraded pipeline: no model for {} in {dir}. Fill them with: {FILL_COMMAND}",
-                    missing.join("; ")
-                ));
-            }
+            let filled = |asked_default: bool, got: &Option<String>| if asked_default { got.clone() } else { Some(String::new()) };
+            let shown = RoleModels {
+                depth: filled(req.depth == ModelChoice::Default && !req.sensor_depth, &depth),
+                semantic_prior: filled(req.semantic_prior == ModelChoice::Default, &prior),
+                ..RoleModels::default()
+            };
+            warning = shown.warning(&self.models_dir);
         } else if mode == Mode::Paper && req.depth == ModelChoice::Default && !req.sensor_depth && depth.is_none() {
             notes.push(format!("no depth model in {dir}: mode paper runs RGB-only (SLIC, location prior). Fill it with: {FILL_COMMAND}"));
         }
@@ -573,7 +569,7 @@ impl Policy {
             concurrent_models: req.concurrent_models,
             ..LabellerConfig::default()
         };
-        Ok(Resolved { config, notes })
+        Ok(Resolved { config, notes, warning })
     }
 
     /// The mode's preset, the `params` object merged over it, then `k` and `superpixels`.
@@ -887,14 +883,18 @@ mod tests {
         let p = Policy::scan_with(t.path(), true);
         let geo = p.resolve(&LabelRequest::default()).unwrap();
         assert_eq!(models(&geo), (None, None, None));
-        let degraded: Vec<_> = geo.notes.iter().filter(|n| n.contains("degraded pipeline")).collect();
-        assert_eq!(degraded.len(), 1, "{:?}", geo.notes);
-        assert!(degraded[0].contains("semantic prior") && degraded[0].contains("depth") && degraded[0].contains("freespace models install"));
+        let w = geo.warning.as_deref().unwrap_or_default();
+        assert!(w.starts_with("degraded pipeline") && w.contains("no semantic prior model") && w.contains("no depth model"), "{w}");
+        assert!(w.contains("freespace models install"), "{w}");
+        assert_eq!(geo.warning, RoleModels::default().warning(t.path()));
         // Asked-for "none" is not a degradation; sensor depth fills the depth role.
         let quiet = p
             .resolve(&LabelRequest { semantic_prior: ModelChoice::None, sensor_depth: true, features: ModelChoice::None, ..LabelRequest::default() })
             .unwrap();
-        assert!(quiet.notes.is_empty(), "{:?}", quiet.notes);
+        assert!(quiet.notes.is_empty() && quiet.warning.is_none(), "{quiet:?}");
+        let only_prior = p.resolve(&LabelRequest { sensor_depth: true, ..LabelRequest::default() }).unwrap();
+        let w = only_prior.warning.unwrap_or_default();
+        assert!(w.contains("no semantic prior model") && !w.contains("no depth model"), "{w}");
         let paper = p.resolve(&mode(Mode::Paper)).unwrap();
         assert!(paper.notes.iter().any(|n| n.contains("no features model")), "{:?}", paper.notes);
         assert!(paper.notes.iter().any(|n| n.contains("RGB-only")), "{:?}", paper.notes);

@@ -291,7 +291,7 @@ fn load_labeller(policy: &Policy, threads: usize) -> (Labeller, Vec<String>) {
         };
         match policy.resolve(&req) {
             Ok(r) => {
-                for n in r.notes {
+                for n in r.warning.into_iter().chain(r.notes) {
                     let n = if mode == Mode::Geometric { n } else { format!("mode {mode}: {n}") };
                     if !notes.contains(&n) {
                         notes.push(n);
