@@ -121,6 +121,8 @@ fn float_twin(models_dir: &Path, name: &str) -> Option<String> {
 }
 
 /// Which models the labeller uses (folder names inside the models directory; `None` = off).
+/// Front ends build it with [`crate::policy::labeller_config`] (per mode); `Default` is the
+/// default mode's configuration with the int8 folder names.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct LabellerConfig {
     /// Depth model folder (default `pydnet_indoor_int8`, PyDNet++ quantised by `models import`;
@@ -128,8 +130,8 @@ pub struct LabellerConfig {
     pub depth: Option<String>,
     /// Semantic-prior model folder (default `deeplabv3_ade20k_int8`; float likewise).
     pub semantic_prior: Option<String>,
-    /// Features model folder (default none: the default mode does not need them; the paper and
-    /// Tsutsui modes use `vit_s14` when present).
+    /// Features model folder (default none: the default mode with a prior does not need them;
+    /// the policy gives the paper and Tsutsui modes `vit_s14` when present).
     pub features: Option<String>,
     /// Longer side of the working resolution, pixels (512: models' native scale, DASP fast).
     pub work_long_side: usize,
@@ -457,7 +459,7 @@ impl Labeller {
             features: &grid_refs,
             semantic_prior: semantic.as_deref(),
         };
-        let out = run(&input, &params)?;
+        let out = run(&input, params)?;
         t.pipeline_ms = ms(t0);
         let t0 = Instant::now();
         let mask = freespace_core::postprocess::resize_mask_bilinear(&out.mask, w0, h0);
