@@ -167,7 +167,7 @@ pub fn label(
 pub fn depth(bytes: &[u8], limits: DecodeLimits, size: (usize, usize)) -> Result<DepthMap, ApiError> {
     let img = decode("depth", bytes, limits)?;
     // The rule `freespace label --depth-dir` applies too.
-    let d = freespace_server::policy::sensor_depth(img)
+    let d = freespace_labeller::policy::sensor_depth(img)
         .map_err(|e| ApiError::unprocessable("bad_depth", e.to_string()))?;
     check_size("depth", d.width(), d.height(), size)?;
     Ok(d)

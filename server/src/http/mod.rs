@@ -8,9 +8,8 @@
 //! queue is answered `503` with `Retry-After`. Every request gets an id (`x-request-id`, taken
 //! from the request when it has one) that tags its log lines.
 //!
-//! [`Labeller`]: freespace_server::label::Labeller
+//! [`Labeller`]: freespace_labeller::label::Labeller
 
-pub mod cli;
 pub mod decode;
 pub mod error;
 pub mod metrics;
@@ -98,7 +97,7 @@ pub struct AppState {
     /// Name of the installed segmenter, if any.
     pub segmenter: Option<String>,
     /// Roles of the default pipeline that no installed model fills (see [`Ready::degraded`]).
-    pub missing_roles: Vec<freespace_server::policy::MissingRole>,
+    pub missing_roles: Vec<freespace_labeller::policy::MissingRole>,
 }
 
 /// The request id, in the request's extensions.
@@ -131,8 +130,8 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         None => worker::find_segmenter(&config.models_dir),
         Some(name) => {
             let path = config.models_dir.join(name);
-            let ok = freespace_server::models::Manifest::load(&path)
-                .map(|m| m.role == freespace_server::models::Role::Segmenter)
+            let ok = freespace_labeller::models::Manifest::load(&path)
+                .map(|m| m.role == freespace_labeller::models::Role::Segmenter)
                 .unwrap_or(false);
             if !ok {
                 return Err(ServeError::Segmenter {
@@ -147,7 +146,7 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         .as_deref()
         .and_then(Path::file_name)
         .map(|n| n.to_string_lossy().into_owned());
-    let roles = freespace_server::policy::RoleModels::installed(&config.models_dir);
+    let roles = freespace_labeller::policy::RoleModels::installed(&config.models_dir);
     let missing_roles = roles.missing();
     if let Some(w) = roles.warning(&config.models_dir) {
         eprintln!("warning: {w}");
@@ -273,7 +272,7 @@ pub struct Ready {
     /// what is missing and `freespace models install` fills it).
     pub degraded: bool,
     /// The missing roles and what the labeller does without each.
-    pub missing_roles: Vec<freespace_server::policy::MissingRole>,
+    pub missing_roles: Vec<freespace_labeller::policy::MissingRole>,
 }
 
 /// Readiness: 200 once every worker has loaded its models, else 503.

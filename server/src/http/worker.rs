@@ -16,10 +16,10 @@ use std::time::Instant;
 use freespace_core::image::{DepthScale, Mask};
 use freespace_core::metrics::confusion;
 use freespace_core::pipeline::Mode;
-use freespace_server::label::{LabelError, Labeller, LabellerConfig};
-use freespace_server::policy::{LabelRequest, Policy};
-use freespace_server::models::{self, Manifest, Role, SegmenterModel};
-use freespace_server::runtime::SessionConfig;
+use freespace_labeller::label::{ms, LabelError, Labeller, LabellerConfig};
+use freespace_labeller::policy::{LabelRequest, Policy};
+use freespace_labeller::models::{self, Manifest, Role, SegmenterModel};
+use freespace_labeller::runtime::SessionConfig;
 use serde::Serialize;
 use tokio::sync::oneshot;
 use utoipa::ToSchema;
@@ -389,10 +389,6 @@ fn worker_main(i: usize, config: &PoolConfig, rx: &Mutex<Receiver<Job>>, status:
         let _ = job.reply.send(res);
     }
     tracing::info!(worker = i, "worker stopped");
-}
-
-fn ms(t: Instant) -> f64 {
-    t.elapsed().as_secs_f64() * 1e3
 }
 
 fn label_error(e: LabelError) -> ApiError {

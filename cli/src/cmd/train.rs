@@ -1,0 +1,495 @@
+//! `freespace train`: argument parsing, input checks, the progress bar, ONNX export of the
+//! trained model in the segmenter layout (with its manifest) and optional predictions through
+//! the exported model. The training itself is `freespace_train` (train/).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use freespace_labeller::eval::read_stem_list;
+use freespace_labeller::models::manifest::FeatureKind;
+use freespace_labeller::models::preprocess::normalize_unit_chw;
+use freespace_labeller::models::Manifest;
+use freespace_onnx::export::{export_frozen_head, export_segformer, frozen_head_manifest, segformer_manifest};
+use freespace_onnx::OnnxModel;
+use freespace_train::data::{self, Augment};
+use freespace_train::head::{self, CachedView, FrozenHeadTask};
+use freespace_train::segformer::SegformerConfig;
+use freespace_train::trainer::{self, Event, SegformerTask, TrainConfig};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::ModelsDir;
+
+/// Architectures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Arch {
+    /// SegFormer-B0 (MiT-b0 + all-MLP decoder), from scratch or `--init` HF safetensors.
+    #[value(name = "segformer-b0")]
+    SegformerB0,
+    /// SegFormer-style MLP head on a frozen ONNX `cnn_map` features model (`--features`,
+    /// default efficientnet_lite0: feat_s8/s16/s32), features cached once per image view.
+    FrozenHead,
+}
+
+/// `freespace train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Training photos (`<stem>.png|jpg`).
+    #[arg(long)]
+    images: PathBuf,
+    /// Training masks (`<stem>.png`; 0 = not free, one non-zero value such as 255 = free).
+    #[arg(long)]
+    masks: PathBuf,
+    /// Validation photos (for per-epoch IoU and early stopping).
+    #[arg(long, requires = "val_masks")]
+    val_images: Option<PathBuf>,
+    /// Validation masks.
+    #[arg(long, requires = "val_images")]
+    val_masks: Option<PathBuf>,
+    /// Only these training stems (a file with one stem per line, e.g. train.txt).
+    #[arg(long)]
+    list: Option<PathBuf>,
+    /// Only these validation stems.
+    #[arg(long)]
+    val_list: Option<PathBuf>,
+    /// Architecture.
+    #[arg(long, value_enum, default_value = "segformer-b0")]
+    arch: Arch,
+    /// Output ONNX file; `manifest.toml` (role = "segmenter") is written next to it, so its
+    /// folder is a model folder `freespace serve` can use.
+    #[arg(long)]
+    out: PathBuf,
+    /// Epochs.
+    #[arg(long, default_value_t = 50)]
+    epochs: usize,
+    /// Batch size.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// SGD learning rate (momentum 0.9, polynomial decay).
+    #[arg(long, default_value_t = 0.01)]
+    lr: f64,
+    /// Weight decay.
+    #[arg(long, default_value_t = 5e-4)]
+    wd: f64,
+    /// Square training/export size.
+    #[arg(long, default_value_t = 224)]
+    size: usize,
+    /// Seed (initialisation, shuffling, augmentation).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Early-stopping patience in epochs without a better validation IoU (0 = off).
+    #[arg(long, default_value_t = 10)]
+    patience: usize,
+    /// Resume from the checkpoint folder's last.safetensors.
+    #[arg(long)]
+    resume: bool,
+    /// Checkpoint folder (default: <out folder>/checkpoints).
+    #[arg(long)]
+    checkpoints: Option<PathBuf>,
+    /// Hugging Face safetensors to start from (`nvidia/mit-b0` or `nvidia/segformer-b0-*`);
+    /// tensors of another shape (the classifier) are skipped.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Stop after this many epochs in this call (the schedule still spans --epochs; --resume
+    /// continues).
+    #[arg(long)]
+    stop_after: Option<usize>,
+    /// Worker threads for candle (default: one per core).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// After training, segment these photos with the exported model through ONNX Runtime.
+    #[arg(long, requires = "predict_out")]
+    predict: Option<PathBuf>,
+    /// Output folder for the predicted masks (`<stem>.png`, 0/255).
+    #[arg(long)]
+    predict_out: Option<PathBuf>,
+    /// Skip training: export (and predict) from the checkpoint folder's best.safetensors.
+    #[arg(long)]
+    export_only: bool,
+    /// frozen-head: the features model folder (in --models).
+    #[arg(long, default_value = "efficientnet_lite0")]
+    features: String,
+    #[command(flatten)]
+    pub(crate) models: ModelsDir,
+    /// frozen-head: cached views per training image (1 plain, 1 flipped, the rest
+    /// scale-crop + colour jitter + random flip).
+    #[arg(long, default_value_t = 4)]
+    views: usize,
+    /// frozen-head: decoder channels.
+    #[arg(long, default_value_t = 256)]
+    head_dim: usize,
+}
+
+fn check_writable(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir)
+        .with_context(|| format!("cannot create the output folder {}", dir.display()))?;
+    let probe = dir.join(".freespace-write-test");
+    std::fs::write(&probe, b"")
+        .with_context(|| format!("the output folder {} is not writable", dir.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}
+
+/// Runs `freespace train`.
+pub fn run(a: TrainArgs) -> Result<()> {
+    if a.size == 0 || a.size % 32 != 0 {
+        bail!("--size must be a positive multiple of 32 (got {})", a.size);
+    }
+    if a.batch == 0 || a.epochs == 0 {
+        bail!("--batch and --epochs must be at least 1");
+    }
+    if a.out.extension().and_then(|e| e.to_str()) != Some("onnx") {
+        bail!("--out must name an .onnx file (got {})", a.out.display());
+    }
+    let out_dir = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+        .to_path_buf();
+    check_writable(&out_dir)?;
+    let ckpt = a
+        .checkpoints
+        .clone()
+        .unwrap_or_else(|| out_dir.join("checkpoints"));
+    check_writable(&ckpt)?;
+    if let Some(p) = &a.predict_out {
+        check_writable(p)?;
+    }
+    if let Some(t) = a.threads {
+        // candle's CPU pool reads RAYON_NUM_THREADS when first used (nothing has run yet).
+        std::env::set_var("RAYON_NUM_THREADS", t.max(1).to_string());
+    }
+    let pairs =
+        data::pair(&a.images, &a.masks, a.list.as_deref().map(read_stem_list).transpose()?.as_deref()).context("training data")?;
+    let val_pairs = match (&a.val_images, &a.val_masks) {
+        (Some(i), Some(m)) => {
+            data::pair(i, m, a.val_list.as_deref().map(read_stem_list).transpose()?.as_deref()).context("validation data")?
+        }
+        _ => Vec::new(),
+    };
+    let train = data::load(&pairs).context("training data")?;
+    let val = data::load(&val_pairs).context("validation data")?;
+    eprintln!(
+        "{} training pairs, {} validation pairs",
+        train.len(),
+        val.len()
+    );
+    if a.arch == Arch::FrozenHead {
+        return run_frozen_head(&a, &train, &val, &out_dir, &ckpt);
+    }
+
+    let cfg = SegformerConfig::b0(2);
+    let p = cfg.init(a.seed)?;
+    if let Some(init) = &a.init {
+        let (loaded, skipped) = p
+            .clone()
+            .load_safetensors(init)
+            .with_context(|| format!("loading {}", init.display()))?;
+        eprintln!(
+            "{}: {} tensors loaded, {} skipped",
+            init.display(),
+            loaded.len(),
+            skipped.len()
+        );
+    }
+    eprintln!("SegFormer-B0: {} trainable parameters", p.count_trainable());
+    if !a.export_only {
+        let task = SegformerTask {
+            cfg: &cfg,
+            train: &train,
+            val: &val,
+            size: a.size,
+            aug: Augment::TRAIN,
+        };
+        run_training(&task, &p, &train_config(&a, &ckpt, "segformer-b0"), a.resume)?;
+    }
+    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
+        .context("loading the best checkpoint")?;
+    let model = export_segformer(&cfg, &p.to_host()?, a.size)?;
+    let file = save_onnx(&model, &a.out)?;
+    let file = file.as_str();
+    let manifest = segformer_manifest(file, a.size).save(&out_dir)?;
+    println!("wrote {} and {}", a.out.display(), manifest.display());
+    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
+        predict_dir(&out_dir, images, out, a.threads.unwrap_or(0))?;
+    }
+    Ok(())
+}
+
+/// Writes an exported model and returns its file name (for the manifest's `file`).
+fn save_onnx(model: &OnnxModel, out: &Path) -> Result<String> {
+    model.save(out).with_context(|| format!("writing {}", out.display()))?;
+    Ok(out.file_name().and_then(|f| f.to_str()).unwrap_or("model.onnx").to_string())
+}
+
+fn train_config(a: &TrainArgs, ckpt: &Path, arch: &str) -> TrainConfig {
+    TrainConfig {
+        epochs: a.epochs,
+        batch: a.batch,
+        lr: a.lr,
+        weight_decay: a.wd,
+        momentum: 0.9,
+        seed: a.seed,
+        patience: a.patience,
+        checkpoint_dir: ckpt.to_path_buf(),
+        arch: arch.into(),
+        stop_after: a.stop_after,
+    }
+}
+
+/// Trains with a progress bar (loss and last val IoU) and one line per epoch.
+fn run_training(
+    task: &dyn trainer::Task,
+    p: &freespace_train::params::Params,
+    tc: &TrainConfig,
+    resume: bool,
+) -> Result<()> {
+    let bar = ProgressBar::new((tc.epochs * task.train_len().div_ceil(tc.batch)) as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} batches {elapsed}<{eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut last_val = String::new();
+    let s = trainer::train(task, p, tc, resume, &mut |e| match e {
+        Event::Batch(ep, bi, per, l) => {
+            bar.set_position((ep * per + bi + 1) as u64);
+            bar.set_message(format!("epoch {} loss {l:.4}{last_val}", ep + 1));
+        }
+        Event::Epoch(r) => {
+            last_val = r
+                .val_iou
+                .map(|v| format!(" val IoU {v:.4}"))
+                .unwrap_or_default();
+            let line = format!(
+                "epoch {:>3}: loss {:.4}{} ({:.2} img/s){}",
+                r.epoch + 1,
+                r.loss,
+                last_val,
+                r.images_per_s,
+                if r.best { " *" } else { "" }
+            );
+            if bar.is_hidden() {
+                eprintln!("{line}");
+            } else {
+                bar.println(line);
+            }
+        }
+    })?;
+    bar.finish_and_clear();
+    if s.stopped_early {
+        eprintln!("early stop (patience {})", tc.patience);
+    }
+    match s.best {
+        // Without a validation set the trainer ranks epochs by (negated) training loss.
+        Some((_, e)) if task.val_len() == 0 => eprintln!("best epoch {} (lowest training loss; no validation set)", e + 1),
+        Some((b, e)) => eprintln!("best epoch {} (val IoU {b:.4})", e + 1),
+        None => {}
+    }
+    Ok(())
+}
+
+/// A features model folder opened for feature caching: session, manifest, ONNX path.
+struct Backbone {
+    session: ort::session::Session,
+    manifest: Manifest,
+    onnx: PathBuf,
+}
+
+impl Backbone {
+    fn open(dir: &Path, threads: usize) -> Result<Self> {
+        let manifest =
+            Manifest::load(dir).with_context(|| format!("features model {}", dir.display()))?;
+        let spec = manifest
+            .features
+            .as_ref()
+            .with_context(|| format!("{} is not a features model", dir.display()))?;
+        if spec.kind != FeatureKind::CnnMap {
+            bail!("--arch frozen-head needs a cnn_map features model (feat maps [1,C,h,w]); {} has {:?}", dir.display(), spec.kind);
+        }
+        let onnx = if manifest.file.is_absolute() {
+            manifest.file.clone()
+        } else {
+            dir.join(&manifest.file)
+        };
+        freespace_labeller::runtime::init().context("ONNX Runtime (run scripts/setup.sh)")?;
+        let session = freespace_labeller::runtime::session_from_file(
+            &onnx,
+            &freespace_labeller::runtime::SessionConfig::with_threads(threads),
+        )?;
+        Ok(Self {
+            session,
+            manifest,
+            onnx,
+        })
+    }
+    /// Feature maps (finest first) of a CHW [0,1] RGB view.
+    fn features(
+        &mut self,
+        chw: &[f32],
+        size: usize,
+    ) -> Result<Vec<freespace_train::candle_core::Tensor>> {
+        let x = normalize_unit_chw(chw, &self.manifest.input);
+        let t = ort::value::Tensor::from_array(([1usize, 3, size, size], x.into_boxed_slice()))?;
+        let name = self.manifest.input.name.clone();
+        let outs = self.session.run(ort::inputs![name.as_str() => t])?;
+        let mut feats = Vec::new();
+        for o in self.manifest.output_names() {
+            let (shape, data) = outs[o.as_str()]
+                .try_extract_tensor::<f32>()
+                .with_context(|| format!("feature output {o}"))?;
+            let dims: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
+            if dims.len() != 4 {
+                bail!("feature output {o} has shape {dims:?}, expected [1,C,h,w]");
+            }
+            feats.push(freespace_train::candle_core::Tensor::from_vec(
+                data.to_vec(),
+                dims,
+                &freespace_train::candle_core::Device::Cpu,
+            )?);
+        }
+        Ok(feats)
+    }
+}
+
+fn run_frozen_head(
+    a: &TrainArgs,
+    train: &[data::Sample],
+    val: &[data::Sample],
+    out_dir: &Path,
+    ckpt: &Path,
+) -> Result<()> {
+    let dir = a.models.dir().join(&a.features);
+    let mut bb = Backbone::open(&dir, a.threads.unwrap_or(0))?;
+    let t = std::time::Instant::now();
+    let mut rng = freespace_train::rng::Rng::stream(a.seed, 0xFEA7);
+    let views = a.views.max(1);
+    let mut train_v = Vec::with_capacity(train.len());
+    for s in train {
+        let mut vs = Vec::with_capacity(views);
+        for v in 0..views {
+            let aug = match v {
+                0 => Augment::NONE,
+                1 => Augment {
+                    flip: false,
+                    ..Augment::NONE
+                },
+                _ => Augment::TRAIN,
+            };
+            let (mut img, mut mask) = data::view(s, a.size, aug, &mut rng);
+            if v == 1 {
+                flip_chw(&mut img, 3, a.size);
+                flip_chw_u8(&mut mask, a.size);
+            }
+            vs.push(CachedView {
+                feats: bb.features(&img, a.size)?,
+                mask,
+            });
+        }
+        train_v.push(vs);
+    }
+    let mut val_v = Vec::with_capacity(val.len());
+    for s in val {
+        let (img, mask) = data::view(s, a.size, Augment::NONE, &mut rng);
+        val_v.push(CachedView {
+            feats: bb.features(&img, a.size)?,
+            mask,
+        });
+    }
+    let n_views = train_v.len() * views + val_v.len();
+    eprintln!(
+        "cached {} feature views in {:.1} s ({:.1} ms each)",
+        n_views,
+        t.elapsed().as_secs_f64(),
+        t.elapsed().as_secs_f64() * 1e3 / n_views.max(1) as f64
+    );
+    let first = train_v
+        .first()
+        .and_then(|v| v.first())
+        .context("no training views")?;
+    let chans: Vec<usize> = first
+        .feats
+        .iter()
+        .map(|f| f.dim(1))
+        .collect::<Result<_, _>>()?;
+    let shapes: Vec<String> = first
+        .feats
+        .iter()
+        .map(|f| format!("{:?}", f.dims()))
+        .collect();
+    eprintln!("features {}: {}", a.features, shapes.join(" "));
+    let p = head::init_head(&chans, a.head_dim, a.seed)?;
+    eprintln!("frozen head: {} trainable parameters", p.count_trainable());
+    let stride = a.size / first.feats[0].dim(2)?.max(1);
+    let task = FrozenHeadTask {
+        train: train_v,
+        val: val_v,
+        size: a.size,
+    };
+    if !a.export_only {
+        run_training(&task, &p, &train_config(a, ckpt, "frozen-head"), a.resume)?;
+    }
+    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
+        .context("loading the best checkpoint")?;
+    let model = export_frozen_head(&bb.onnx, &bb.manifest, &p.to_host()?, a.size)?;
+    let file = save_onnx(&model, &a.out)?;
+    let file = file.as_str();
+    let stride = u32::try_from(stride).context("feature stride")?;
+    let manifest = frozen_head_manifest(&bb.manifest, &a.features, &bb.onnx, file, a.size, stride).save(out_dir)?;
+    println!("wrote {} and {}", a.out.display(), manifest.display());
+    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
+        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
+    }
+    Ok(())
+}
+
+fn flip_chw(x: &mut [f32], c: usize, size: usize) {
+    for k in 0..c {
+        for y in 0..size {
+            x[(k * size + y) * size..(k * size + y + 1) * size].reverse();
+        }
+    }
+}
+
+fn flip_chw_u8(x: &mut [u8], size: usize) {
+    for y in 0..size {
+        x[y * size..(y + 1) * size].reverse();
+    }
+}
+
+/// Segments every photo in `images` with the model folder `model_dir` (through the server's
+/// `SegmenterModel`, i.e. exactly as `freespace serve` would) and writes 0/255 masks.
+pub fn predict_dir(model_dir: &Path, images: &Path, out: &Path, threads: usize) -> Result<()> {
+    use freespace_labeller::models::SegmenterModel;
+    use freespace_labeller::runtime::SessionConfig;
+    let mut m = SegmenterModel::open(model_dir, &SessionConfig::with_threads(threads))
+        .context("opening the exported model")?;
+    let files = freespace_labeller::batch::collect_images(&[images.to_path_buf()])
+        .context("listing photos")?;
+    let t = std::time::Instant::now();
+    for f in &files {
+        let img = image::open(f)
+            .with_context(|| format!("decoding {}", f.display()))?
+            .to_rgb8();
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let rgb = freespace_core::image::RgbImage::from_raw(w, h, img.into_raw())?;
+        let s = m.predict(&rgb)?;
+        let px: Vec<u8> = s
+            .probability
+            .iter()
+            .map(|&p| if p > 0.5 { 255 } else { 0 })
+            .collect();
+        let stem = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mask");
+        image::GrayImage::from_raw(w as u32, h as u32, px)
+            .context("mask buffer")?
+            .save(out.join(format!("{stem}.png")))
+            .with_context(|| format!("writing the mask for {stem}"))?;
+    }
+    println!(
+        "{} masks in {} ({:.1} ms per image incl. decoding)",
+        files.len(),
+        out.display(),
+        t.elapsed().as_secs_f64() * 1e3 / files.len().max(1) as f64
+    );
+    Ok(())
+}

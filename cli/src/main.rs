@@ -1,0 +1,66 @@
+//! `freespace` command-line entry point: the command tree and dispatch. Each command's
+//! arguments and its call into the libraries live in [`cmd`].
+
+mod cmd;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+
+use cmd::{eval, label, models, onnx, positives, self_train, serve, train};
+
+#[derive(Parser)]
+#[command(
+    name = "freespace",
+    version,
+    about = "Free-space segmentation of indoor photos"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Label photos automatically (no human labels): writes free-space masks.
+    Label(label::LabelArgs),
+    /// Score predicted masks against ground truth: CSV, summary, HTML report.
+    Eval(eval::EvalArgs),
+    /// Pick traversable training frames out of robot logs (ROS 1 .bag, ROS 2 .mcap) with the
+    /// paper's rules; without topic flags, list the topics and suggest which to use.
+    Positives(positives::PositivesArgs),
+    /// Train a segmenter (SegFormer-B0) on photos and free-space masks; export ONNX + manifest.
+    Train(train::TrainArgs),
+    /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
+    /// photo with it (self-training; no ground truth is read).
+    SelfTrain(self_train::SelfTrainArgs),
+    /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
+    Serve(serve::ServeArgs),
+    /// Model provisioning and checks.
+    Models {
+        #[command(subcommand)]
+        command: models::ModelsCommand,
+    },
+    /// ONNX file utilities.
+    Onnx {
+        #[command(subcommand)]
+        command: onnx::OnnxCommand,
+    },
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Label(a) => {
+            if !label::label(a)? {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
+        Command::Eval(a) => eval::eval(a),
+        Command::Positives(a) => positives::run(a),
+        Command::Train(a) => train::run(a),
+        Command::SelfTrain(a) => self_train::run(a),
+        Command::Serve(a) => serve::run(a).context("freespace serve"),
+        Command::Models { command } => models::run(command),
+        Command::Onnx { command } => onnx::run(command),
+    }
+}

@@ -1,0 +1,222 @@
+//! `freespace models import`: copies the evaluation models from a folder (e.g.
+//! `../shared/models`) into the models directory with their manifests, applying graph edits
+//! that keep the numbers and save time:
+//!
+//! - int8 weights stored as `DequantizeLinear` nodes are folded into float32 initializers;
+//! - DeepLab's dilated convolutions, which tf2onnx wrote as space-to-batch chains (`Pad`,
+//!   `Reshape`, `SpaceToDepth`, `Transpose`, `Conv`, `Transpose`, `DepthToSpace`, `Slice`,
+//!   `Reshape`), become single `Conv` nodes with `dilations` ([`fold_space_to_batch_convs`];
+//!   same numbers to 1e-5, about 3× faster: the layout shuffles cost more than the convolutions);
+//! - DeepLab's final bilinear `Resize` (129² → 513² logits) is removed
+//!   ([`strip_output_resize`]): the floor prior is computed on the 129² logit cells and only the
+//!   one-channel probability is resampled to the image (151 × 513² logits were ~40 M values to
+//!   compute, copy and soft-max per photo).
+//!
+//! The default labeller's two models, PyDNet++ and DeepLabV3, are then quantised to int8 into
+//! `<folder>_int8` ([`super::quantize`], calibrated on [`CALIBRATION_SCENES`] procedural
+//! scenes): about 2.2× faster, same mean IoU on hospital (docs/performance.md, "int8 models").
+//!
+//! A destination that is newer than its source and already has the edits is left alone, so a
+//! second import is quick.
+
+use std::path::{Path, PathBuf};
+
+use thiserror::Error;
+
+use freespace_labeller::models::manifest::{presets, ManifestError};
+use super::quantize::{procedural_scenes, quantize_folder, QuantizeError, QuantizeFolderError};
+use super::rewrite::{fold_space_to_batch_convs, strip_output_resize};
+use crate::{OnnxError, OnnxModel};
+
+/// Import errors.
+#[derive(Debug, Error)]
+pub enum ImportError {
+    /// Reading, editing or writing an ONNX file failed.
+    #[error("{path}: {source}")]
+    Onnx {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        source: OnnxError,
+    },
+    /// A file or folder could not be written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Writing a manifest failed.
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    /// Quantising a model to int8 failed.
+    #[error("quantising {folder} to int8: {source}")]
+    Quantize {
+        /// The model folder.
+        folder: String,
+        /// What went wrong.
+        source: QuantizeFolderError,
+    },
+    /// None of the expected files is in the source folder.
+    #[error("none of the expected models ({}) are in {}", .expected.join(", "), .from.display())]
+    NothingFound {
+        /// The source folder.
+        from: PathBuf,
+        /// The file names looked for.
+        expected: Vec<String>,
+    },
+}
+
+/// The graph edits `models import` applies to the file of model folder `folder`; returns a
+/// line per edit done (empty when the file already had them).
+pub fn apply_edits(folder: &str, m: &mut OnnxModel) -> Result<Vec<String>, OnnxError> {
+    let mut done = Vec::new();
+    let folded = m.fold_dequantize_linear()?;
+    if folded > 0 {
+        done.push(format!(
+            "folded {folded} DequantizeLinear nodes into float32 weights"
+        ));
+    }
+    if folder == "deeplabv3_ade20k" {
+        let n = fold_space_to_batch_convs(m)?;
+        if n > 0 {
+            done.push(format!(
+                "{n} space-to-batch dilated convolutions (Pad, SpaceToDepth, Transpose, Conv, \
+                 Transpose, DepthToSpace, Slice) replaced by Conv with dilations"
+            ));
+        }
+        if let Some(s) = strip_output_resize(m, "logits", 151)? {
+            done.push(format!(
+                "logits now [1,151,129,129] ('{}'; removed {} final Resize nodes)",
+                s.exposed, s.removed_nodes
+            ));
+        }
+    }
+    Ok(done)
+}
+
+/// Model folders that get an `<folder>_int8` twin (the default labeller's models).
+pub const QUANTIZED: [&str; 2] = ["pydnet_indoor", "deeplabv3_ade20k"];
+
+/// Procedural scenes the int8 twins are calibrated on (seeds `0..16`).
+pub const CALIBRATION_SCENES: usize = 16;
+
+/// The int8 twin's folder name of model folder `folder`.
+pub fn int8_name(folder: &str) -> String {
+    format!("{folder}_int8")
+}
+
+/// Quantises `models_dir/folder` into its int8 twin unless the twin is newer than the float
+/// model; returns the lines to print.
+fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportError> {
+    let src = models_dir.join(folder);
+    let name = int8_name(folder);
+    let dst = models_dir.join(&name);
+    let fresh = as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && dst.join(freespace_labeller::models::MANIFEST_FILE).is_file();
+    if fresh {
+        return Ok(vec![format!("  {name}: {} (int8, up to date)", dst.display())]);
+    }
+    let scenes = procedural_scenes(CALIBRATION_SCENES);
+    match quantize_folder(&src, &dst, &name, &scenes, "procedural indoor scenes") {
+        Ok(st) => Ok(vec![format!(
+            "  {name}: {} (int8: {} Conv, {} other ops, {} activations; calibrated on {} procedural scenes)",
+            dst.display(),
+            st.convs,
+            st.other_ops,
+            st.activations,
+            st.images
+        )]),
+        Err(QuantizeFolderError::Quantize(QuantizeError::NothingToQuantize)) => {
+            Ok(vec![format!("  {name}: not written ({folder} has no convolution to quantise)")])
+        }
+        Err(source) => Err(ImportError::Quantize {
+            folder: folder.to_string(),
+            source,
+        }),
+    }
+}
+
+/// `true` when both files exist and `dst` was modified no earlier than `src`.
+fn as_new_as(dst: &Path, src: &Path) -> bool {
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    matches!((mtime(dst), mtime(src)), (Some(d), Some(s)) if d >= s)
+}
+
+/// `true` when `dst` exists, is at least as new as `src` and already has every edit.
+fn up_to_date(folder: &str, src: &Path, dst: &Path) -> bool {
+    if !as_new_as(dst, src) {
+        return false;
+    }
+    match OnnxModel::load(dst) {
+        Ok(mut m) => apply_edits(folder, &mut m).is_ok_and(|d| d.is_empty()),
+        Err(_) => false,
+    }
+}
+
+/// Imports the models of [`presets::shared`] found in `from` into `models_dir`; returns one
+/// line per model (and per skipped file) to print.
+pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, ImportError> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ImportError::Io { path, source }
+    };
+    let onnx = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ImportError::Onnx { path, source }
+    };
+    let mut lines = Vec::new();
+    let mut found = 0;
+    let shared = presets::shared();
+    for (file, folder, mut manifest) in shared.iter().cloned() {
+        let src = from.join(file);
+        if !src.is_file() {
+            lines.push(format!("  {file}: not in {}, skipped", from.display()));
+            continue;
+        }
+        found += 1;
+        let dir = models_dir.join(folder);
+        let dst = dir.join("model.onnx");
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        if !up_to_date(folder, &src, &dst) {
+            let mut m = OnnxModel::load(&src).map_err(onnx(&src))?;
+            let edits = apply_edits(folder, &mut m).map_err(onnx(&src))?;
+            // Written rather than copied: `fs::copy` would carry a read-only mode over.
+            let _ = std::fs::remove_file(&dst);
+            if edits.is_empty() {
+                let bytes = std::fs::read(&src).map_err(io(&src))?;
+                std::fs::write(&dst, bytes).map_err(io(&dst))?;
+            } else {
+                m.save(&dst).map_err(onnx(&dst))?;
+            }
+            for e in edits {
+                lines.push(format!("  {folder}: {e}"));
+            }
+        }
+        manifest.file = "model.onnx".into();
+        manifest.save(&dir)?;
+        lines.push(format!(
+            "  {folder}: {} ({})",
+            dst.display(),
+            manifest.role.as_str()
+        ));
+        if QUANTIZED.contains(&folder) {
+            lines.extend(quantize_twin(models_dir, folder)?);
+        }
+        if folder == "deeplabv3_ade20k" {
+            let fdir = models_dir.join("deeplabv3_ade20k_features");
+            presets::deeplab_features("../deeplabv3_ade20k/model.onnx").save(&fdir)?;
+            lines.push(format!(
+                "  deeplabv3_ade20k_features: {} (features, same file)",
+                fdir.display()
+            ));
+        }
+    }
+    if found == 0 {
+        return Err(ImportError::NothingFound {
+            from: from.to_path_buf(),
+            expected: shared.iter().map(|(f, _, _)| f.to_string()).collect(),
+        });
+    }
+    Ok(lines)
+}
