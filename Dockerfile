@@ -48,7 +48,7 @@ RUN apt-get update \
  && apt-get install -y --no-install-recommends ca-certificates curl \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home /opt/freespace freespace
-# The binary looks for libonnxruntime in /usr/local/lib/freespace/ (see server/src/runtime.rs).
+# The binary looks for libonnxruntime in /usr/local/lib/freespace/ (see labeller/src/runtime.rs).
 COPY --from=build /src/.cache/onnxruntime/lib/ /usr/local/lib/freespace/
 COPY --from=build /usr/local/bin/freespace /usr/local/bin/freespace
 COPY --from=build /src/web /opt/freespace/web

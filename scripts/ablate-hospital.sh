@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduces the ablation / mode / k tables of docs/results.md on ../shared/data/hospital with the
-# development probe (server/examples/probe.rs): model outputs are cached at the 512 px working
+# development probe (labeller/examples/probe.rs): model outputs are cached at the 512 px working
 # resolution in $CACHE (first run ~2 min), then each configuration is scored in seconds.
 #   scripts/ablate-hospital.sh [DATA_DIR] [CACHE_DIR]
 set -euo pipefail
@@ -8,7 +8,7 @@ REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 DATA="${1:-$REPO/../shared/data/hospital}"
 CACHE="${2:-${TMPDIR:-/tmp}/freespace-probe-cache}"
 [[ -d "$DATA/images" ]] || { echo "ablate-hospital.sh: $DATA/images not found (needs ../shared/data)"; exit 1; }
-cargo build --release -q -p freespace-server --example probe
+cargo build --release -q -p freespace-labeller --example probe
 P="$REPO/target/release/examples/probe"
 CFG="$(mktemp -d)"
 trap 'rm -rf "$CFG"' EXIT

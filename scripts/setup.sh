@@ -23,7 +23,7 @@
 # Environment: PYTHON (default python3), CARGO (default cargo), FREESPACE_MODELS, HF_ENDPOINT.
 # Results:
 #   <repo>/.cache/onnxruntime/lib/libonnxruntime.so.1.32.0 (+ libonnxruntime.so link); the
-#   `freespace` binary finds it on its own (see server/src/runtime.rs).
+#   `freespace` binary finds it on its own (see labeller/src/runtime.rs).
 #   <models>/<name>/{model.onnx,manifest.toml} for every role filled; the summary names them.
 set -euo pipefail
 

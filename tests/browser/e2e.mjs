@@ -42,7 +42,7 @@ function check(cond, msg) { if (!cond) throw new Error(msg); }
 async function main() {
   mkdirSync(fixtures, { recursive: true });
   log("writing the fixture scene");
-  execFileSync("cargo", ["test", "--release", "-q", "-p", "freespace-server", "--test", "http", "--", "--ignored", "--exact", "write_browser_fixture"], {
+  execFileSync("cargo", ["test", "--release", "-q", "-p", "freespace-cli", "--test", "http", "--", "--ignored", "--exact", "write_browser_fixture"], {
     cwd: repo, env: { ...process.env, FREESPACE_FIXTURE_DIR: fixtures }, stdio: ["ignore", "ignore", "inherit"],
   });
   const photoPath = path.join(fixtures, "room.png"), labelPath = path.join(fixtures, "room_label.png");

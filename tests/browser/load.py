@@ -124,7 +124,7 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     fix = os.path.join(OUT, "fixtures")
-    subprocess.run(["cargo", "test", "--release", "-q", "-p", "freespace-server", "--test", "http", "--", "--ignored", "write_"],
+    subprocess.run(["cargo", "test", "--release", "-q", "-p", "freespace-cli", "--test", "http", "--", "--ignored", "write_"],
                    cwd=REPO, env={**os.environ, "FREESPACE_FIXTURE_DIR": fix}, check=True, capture_output=True)
     models = os.path.join(OUT, "models")
     os.makedirs(models, exist_ok=True)
