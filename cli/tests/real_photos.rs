@@ -58,7 +58,7 @@ fn hospital(test: &str, models: &[&str]) -> Option<PathBuf> {
     }
     let dir = freespace_labeller::models::default_models_dir();
     for m in models {
-        if !dir.join(m).join("manifest.toml").is_file() {
+        if !freespace_labeller::models::manifest::is_model_folder(&dir.join(m)) {
             eprintln!(
                 "SKIP {test}: {} has no {m} (scripts/setup.sh imports it from ../shared/models)",
                 dir.display()

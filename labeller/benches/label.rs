@@ -42,7 +42,7 @@ fn ready(dir: &Path) -> bool {
         return false;
     }
     for m in [FP32_DEPTH, FP32_PRIOR, DEFAULT_DEPTH, DEFAULT_SEMANTIC_PRIOR] {
-        if !dir.join(m).join(models::MANIFEST_FILE).is_file() {
+        if !models::manifest::is_model_folder(&dir.join(m)) {
             eprintln!(
                 "SKIP label benchmarks: {} has no {m} (run scripts/setup.sh)",
                 dir.display()

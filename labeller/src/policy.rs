@@ -70,8 +70,7 @@ pub const TOKEN_FEATURES: [&str; 2] = ["vit_s14", "efficientnet_lite0"];
 /// The role a model folder's manifest declares, if it has a readable manifest.
 pub fn folder_role(models_dir: &Path, folder: &str) -> Option<Role> {
     let dir = models_dir.join(folder);
-    dir.join(models::MANIFEST_FILE)
-        .is_file()
+    models::manifest::is_model_folder(&dir)
         .then(|| Manifest::load(&dir).ok().map(|m| m.role))
         .flatten()
 }

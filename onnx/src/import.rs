@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
-use freespace_labeller::models::manifest::{presets, ManifestError};
+use freespace_labeller::models::manifest::{is_model_folder, presets, ManifestError};
 use super::quantize::{procedural_scenes, quantize_folder, QuantizeError, QuantizeFolderError};
 use super::rewrite::{fold_space_to_batch_convs, strip_output_resize};
 use crate::{OnnxError, OnnxModel};
@@ -113,7 +113,7 @@ fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportE
     let src = models_dir.join(folder);
     let name = int8_name(folder);
     let dst = models_dir.join(&name);
-    let fresh = as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && dst.join(freespace_labeller::models::MANIFEST_FILE).is_file();
+    let fresh = as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && is_model_folder(&dst);
     if fresh {
         return Ok(vec![format!("  {name}: {} (int8, up to date)", dst.display())]);
     }

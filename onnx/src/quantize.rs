@@ -550,9 +550,8 @@ pub fn quantize_folder(
     calibration: &str,
 ) -> Result<QuantizeStats, QuantizeFolderError> {
     use freespace_labeller::models::manifest::Manifest;
-    use freespace_labeller::models::MANIFEST_FILE;
-    let mut manifest = Manifest::load(&src_dir.join(MANIFEST_FILE))?;
-    let src = if manifest.file.is_absolute() { manifest.file.clone() } else { src_dir.join(&manifest.file) };
+    let mut manifest = Manifest::load(src_dir)?;
+    let src = manifest.model_file(src_dir);
     std::fs::create_dir_all(dst_dir).map_err(|source| QuantizeError::Io { path: dst_dir.to_path_buf(), source })?;
     let scratch = dst_dir.join(".basic-optimized.onnx");
     let dst = dst_dir.join("model.onnx");

@@ -13,7 +13,7 @@ pub mod train;
 use std::path::PathBuf;
 
 /// `--models DIR`, shared by every command that reads or writes model folders.
-#[derive(Debug, Clone, Default, clap::Args)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, clap::Args)]
 pub struct ModelsDir {
     /// Models directory (default: $FREESPACE_MODELS, else <repo>/models).
     #[arg(long = "models", value_name = "DIR", env = "FREESPACE_MODELS")]

@@ -5,18 +5,20 @@
 //! automatic masks of a held-out share of the photos.
 //!
 //! It composes the `label` step (a typed [`LabelRequest`] through the same policy as `label`
-//! and `serve`) and the `train` command (its arguments are built and parsed by clap, so every
-//! check of that command applies); work products go to `<out>/self-train/`.
+//! and `serve`) and the `train` step (typed [`TrainArgs`], `train`'s defaults and checks);
+//! work products go to `<out>/self-train/`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use clap::{Args, FromArgMatches};
+use clap::Args;
+#[cfg(test)]
+use clap::FromArgMatches;
 
 use freespace_labeller::policy::{LabelRequest, ModelChoice};
 
 use super::label::{self, LabelIo};
-use super::train::{self, TrainArgs};
+use super::train::{self, Arch, TrainArgs};
 use super::ModelsDir;
 
 /// `freespace self-train`.
@@ -54,6 +56,7 @@ pub struct SelfTrainArgs {
     models: ModelsDir,
 }
 
+#[cfg(test)]
 fn parse<T: Args + FromArgMatches>(name: &'static str, argv: &[String]) -> Result<T> {
     let cmd = T::augment_args(clap::Command::new(name).no_binary_name(true));
     let m = cmd
@@ -91,10 +94,6 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
     let work = a.out.join("self-train");
     let pass1 = work.join("pass1");
     std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
-    let mut common = Vec::new();
-    if let Some(m) = &a.models.models {
-        common.extend(["--models".to_string(), s(m)]);
-    }
 
     // 1. Automatic masks (resumable: existing masks are kept), the default mode.
     eprintln!("self-train 1/3: labelling {} → {}", a.images.display(), pass1.display());
@@ -140,39 +139,22 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
 
     // 3. Train, export, and segment every photo with the exported model.
     let model = work.join("model").join("model.onnx");
-    let mut argv = vec![
-        "--images".into(),
-        s(&a.images),
-        "--masks".into(),
-        s(&pass1),
-        "--list".into(),
-        s(&fit_list),
-        "--val-images".into(),
-        s(&a.images),
-        "--val-masks".into(),
-        s(&pass1),
-        "--val-list".into(),
-        s(&hold_list),
-        "--arch".into(),
-        "frozen-head".into(),
-        "--features".into(),
-        a.features.clone(),
-        "--out".into(),
-        s(&model),
-        "--epochs".into(),
-        a.epochs.to_string(),
-        "--seed".into(),
-        a.seed.to_string(),
-        "--predict".into(),
-        s(&a.images),
-        "--predict-out".into(),
-        s(&a.out),
-    ];
-    if let Some(t) = a.threads {
-        argv.extend(["--threads".into(), t.to_string()]);
-    }
-    argv.extend(common);
-    train::run(parse::<TrainArgs>("train", &argv)?)?;
+    let train_args = TrainArgs {
+        list: Some(fit_list),
+        val_images: Some(a.images.clone()),
+        val_masks: Some(pass1.clone()),
+        val_list: Some(hold_list),
+        arch: Arch::FrozenHead,
+        features: a.features.clone(),
+        epochs: a.epochs,
+        seed: a.seed,
+        predict: Some(a.images.clone()),
+        predict_out: Some(a.out.clone()),
+        threads: a.threads,
+        models: a.models.clone(),
+        ..TrainArgs::new(a.images.clone(), pass1.clone(), model.clone())
+    };
+    train::run(train_args)?;
     eprintln!(
         "self-train 3/3: masks in {}; model folder {} (servable with `freespace serve --segmenter`)",
         a.out.display(),

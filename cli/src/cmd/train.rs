@@ -32,92 +32,128 @@ pub enum Arch {
 }
 
 /// `freespace train`.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, PartialEq, Args)]
 pub struct TrainArgs {
     /// Training photos (`<stem>.png|jpg`).
     #[arg(long)]
-    images: PathBuf,
+    pub(crate) images: PathBuf,
     /// Training masks (`<stem>.png`; 0 = not free, one non-zero value such as 255 = free).
     #[arg(long)]
-    masks: PathBuf,
+    pub(crate) masks: PathBuf,
     /// Validation photos (for per-epoch IoU and early stopping).
     #[arg(long, requires = "val_masks")]
-    val_images: Option<PathBuf>,
+    pub(crate) val_images: Option<PathBuf>,
     /// Validation masks.
     #[arg(long, requires = "val_images")]
-    val_masks: Option<PathBuf>,
+    pub(crate) val_masks: Option<PathBuf>,
     /// Only these training stems (a file with one stem per line, e.g. train.txt).
     #[arg(long)]
-    list: Option<PathBuf>,
+    pub(crate) list: Option<PathBuf>,
     /// Only these validation stems.
     #[arg(long)]
-    val_list: Option<PathBuf>,
+    pub(crate) val_list: Option<PathBuf>,
     /// Architecture.
     #[arg(long, value_enum, default_value = "segformer-b0")]
-    arch: Arch,
+    pub(crate) arch: Arch,
     /// Output ONNX file; `manifest.toml` (role = "segmenter") is written next to it, so its
     /// folder is a model folder `freespace serve` can use.
     #[arg(long)]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Epochs.
     #[arg(long, default_value_t = 50)]
-    epochs: usize,
+    pub(crate) epochs: usize,
     /// Batch size.
     #[arg(long, default_value_t = 16)]
-    batch: usize,
+    pub(crate) batch: usize,
     /// SGD learning rate (momentum 0.9, polynomial decay).
     #[arg(long, default_value_t = 0.01)]
-    lr: f64,
+    pub(crate) lr: f64,
     /// Weight decay.
     #[arg(long, default_value_t = 5e-4)]
-    wd: f64,
+    pub(crate) wd: f64,
     /// Square training/export size.
     #[arg(long, default_value_t = 224)]
-    size: usize,
+    pub(crate) size: usize,
     /// Seed (initialisation, shuffling, augmentation).
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Early-stopping patience in epochs without a better validation IoU (0 = off).
     #[arg(long, default_value_t = 10)]
-    patience: usize,
+    pub(crate) patience: usize,
     /// Resume from the checkpoint folder's last.safetensors.
     #[arg(long)]
-    resume: bool,
+    pub(crate) resume: bool,
     /// Checkpoint folder (default: <out folder>/checkpoints).
     #[arg(long)]
-    checkpoints: Option<PathBuf>,
+    pub(crate) checkpoints: Option<PathBuf>,
     /// Hugging Face safetensors to start from (`nvidia/mit-b0` or `nvidia/segformer-b0-*`);
     /// tensors of another shape (the classifier) are skipped.
     #[arg(long)]
-    init: Option<PathBuf>,
+    pub(crate) init: Option<PathBuf>,
     /// Stop after this many epochs in this call (the schedule still spans --epochs; --resume
     /// continues).
     #[arg(long)]
-    stop_after: Option<usize>,
+    pub(crate) stop_after: Option<usize>,
     /// Worker threads for candle (default: one per core).
     #[arg(long)]
-    threads: Option<usize>,
+    pub(crate) threads: Option<usize>,
     /// After training, segment these photos with the exported model through ONNX Runtime.
     #[arg(long, requires = "predict_out")]
-    predict: Option<PathBuf>,
+    pub(crate) predict: Option<PathBuf>,
     /// Output folder for the predicted masks (`<stem>.png`, 0/255).
     #[arg(long)]
-    predict_out: Option<PathBuf>,
+    pub(crate) predict_out: Option<PathBuf>,
     /// Skip training: export (and predict) from the checkpoint folder's best.safetensors.
     #[arg(long)]
-    export_only: bool,
+    pub(crate) export_only: bool,
     /// frozen-head: the features model folder (in --models).
     #[arg(long, default_value = "efficientnet_lite0")]
-    features: String,
+    pub(crate) features: String,
     #[command(flatten)]
     pub(crate) models: ModelsDir,
     /// frozen-head: cached views per training image (1 plain, 1 flipped, the rest
     /// scale-crop + colour jitter + random flip).
     #[arg(long, default_value_t = 4)]
-    views: usize,
+    pub(crate) views: usize,
     /// frozen-head: decoder channels.
     #[arg(long, default_value_t = 256)]
-    head_dim: usize,
+    pub(crate) head_dim: usize,
+}
+
+impl TrainArgs {
+    /// The arguments of `freespace train --images IMAGES --masks MASKS --out OUT`: every other
+    /// field at its command-line default (a test checks them against clap's).
+    pub fn new(images: PathBuf, masks: PathBuf, out: PathBuf) -> Self {
+        Self {
+            images,
+            masks,
+            val_images: None,
+            val_masks: None,
+            list: None,
+            val_list: None,
+            arch: Arch::SegformerB0,
+            out,
+            epochs: 50,
+            batch: 16,
+            lr: 0.01,
+            wd: 5e-4,
+            size: 224,
+            seed: 0,
+            patience: 10,
+            resume: false,
+            checkpoints: None,
+            init: None,
+            stop_after: None,
+            threads: None,
+            predict: None,
+            predict_out: None,
+            export_only: false,
+            features: "efficientnet_lite0".into(),
+            models: ModelsDir::default(),
+            views: 4,
+            head_dim: 256,
+        }
+    }
 }
 
 fn check_writable(dir: &Path) -> Result<()> {
@@ -307,11 +343,7 @@ impl Backbone {
         if spec.kind != FeatureKind::CnnMap {
             bail!("--arch frozen-head needs a cnn_map features model (feat maps [1,C,h,w]); {} has {:?}", dir.display(), spec.kind);
         }
-        let onnx = if manifest.file.is_absolute() {
-            manifest.file.clone()
-        } else {
-            dir.join(&manifest.file)
-        };
+        let onnx = manifest.model_file(dir);
         freespace_labeller::runtime::init().context("ONNX Runtime (run scripts/setup.sh)")?;
         let session = freespace_labeller::runtime::session_from_file(
             &onnx,
@@ -492,4 +524,20 @@ pub fn predict_dir(model_dir: &Path, images: &Path, out: &Path, threads: usize) 
         t.elapsed().as_secs_f64() * 1e3 / files.len().max(1) as f64
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::{Args, FromArgMatches};
+
+    #[test]
+    fn new_has_the_command_line_defaults() {
+        let cmd = TrainArgs::augment_args(clap::Command::new("train").no_binary_name(true));
+        let m = cmd.try_get_matches_from(["--images", "i", "--masks", "m", "--out", "o.onnx"]).unwrap();
+        let mut parsed = TrainArgs::from_arg_matches(&m).unwrap();
+        // `--models` also reads FREESPACE_MODELS, which a test run may set.
+        parsed.models = ModelsDir::default();
+        assert_eq!(parsed, TrainArgs::new("i".into(), "m".into(), "o.onnx".into()));
+    }
 }

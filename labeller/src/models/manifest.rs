@@ -53,6 +53,21 @@ use thiserror::Error;
 /// The manifest file name inside a model folder.
 pub const MANIFEST_FILE: &str = "manifest.toml";
 
+/// The manifest file of a model folder, or `path` itself when it is not a folder (a manifest
+/// file path).
+pub fn manifest_path(path: &Path) -> PathBuf {
+    if path.is_dir() {
+        path.join(MANIFEST_FILE)
+    } else {
+        path.to_path_buf()
+    }
+}
+
+/// Whether `dir` is a model folder: it holds a manifest file.
+pub fn is_model_folder(dir: &Path) -> bool {
+    dir.join(MANIFEST_FILE).is_file()
+}
+
 /// Manifest errors.
 #[derive(Debug, Error)]
 pub enum ManifestError {
@@ -357,13 +372,18 @@ impl Manifest {
         Ok(m)
     }
 
+    /// The ONNX file, `file` resolved against `dir`, the folder holding the manifest.
+    pub fn model_file(&self, dir: &Path) -> PathBuf {
+        if self.file.is_absolute() {
+            self.file.clone()
+        } else {
+            dir.join(&self.file)
+        }
+    }
+
     /// Reads `dir/manifest.toml` (or a manifest file path).
     pub fn load(path: &Path) -> Result<Self, ManifestError> {
-        let file = if path.is_dir() {
-            path.join(MANIFEST_FILE)
-        } else {
-            path.to_path_buf()
-        };
+        let file = manifest_path(path);
         let text = std::fs::read_to_string(&file).map_err(|source| ManifestError::Io {
             path: file.clone(),
             source,

@@ -234,11 +234,7 @@ pub struct ModelHandle {
 impl ModelHandle {
     /// Opens a model folder (or a manifest file path).
     pub fn open(path: &Path, config: &SessionConfig) -> Result<Self, ModelError> {
-        let manifest_path = if path.is_dir() {
-            path.join(MANIFEST_FILE)
-        } else {
-            path.to_path_buf()
-        };
+        let manifest_path = manifest::manifest_path(path);
         let manifest = Manifest::load(&manifest_path)?;
         let dir = manifest_path.parent().unwrap_or(Path::new("."));
         let fallback = dir
@@ -257,11 +253,7 @@ impl ModelHandle {
         fallback_name: &str,
         config: &SessionConfig,
     ) -> Result<Self, ModelError> {
-        let model_path = if manifest.file.is_absolute() {
-            manifest.file.clone()
-        } else {
-            base.join(&manifest.file)
-        };
+        let model_path = manifest.model_file(base);
         if !model_path.is_file() {
             return Err(ModelError::ModelFileMissing {
                 path: model_path,
@@ -1111,7 +1103,7 @@ pub fn discover(models_dir: &Path) -> Vec<PathBuf> {
         .map(|rd| {
             rd.filter_map(|e| e.ok())
                 .map(|e| e.path())
-                .filter(|p| p.join(MANIFEST_FILE).is_file())
+                .filter(|p| manifest::is_model_folder(p))
                 .collect()
         })
         .unwrap_or_default();
