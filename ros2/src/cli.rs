@@ -1,0 +1,145 @@
+//! `freespace ros2`: the command-line arguments (flags over the `--params-file` over the
+//! defaults) and the entry point.
+
+use std::net::IpAddr;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use anyhow::{Context, Result};
+use clap::Args;
+
+use crate::names::{parse_remap, Remap};
+use crate::node::{self, NodeConfig};
+use crate::params::{self, Method, Params};
+use crate::stats::Stats;
+
+/// `freespace ros2`: a ROS 2 node (no ROS installation needed) that labels free space in a
+/// camera stream and publishes `~/mask`, `~/probability`, `~/label_info` (and `~/overlay`).
+#[derive(Debug, Clone, Default, Args)]
+pub struct Ros2Args {
+    /// ROS 2 parameter file (`freespace: ros__parameters: {image_topic: …}`); flags override it.
+    #[arg(long)]
+    pub params_file: Option<PathBuf>,
+    /// DDS domain.
+    #[arg(long, env = "ROS_DOMAIN_ID", default_value_t = 0)]
+    pub domain_id: u16,
+    /// Node namespace (outputs are /<namespace>/freespace/…).
+    #[arg(long)]
+    pub namespace: Option<String>,
+    /// Remapping FROM:=TO (repeatable; `__ns:=/ns` sets the namespace), e.g.
+    /// `--remap /camera/image_raw:=/cam/color/image_raw --remap ~/mask:=/freespace_mask`.
+    #[arg(long, short = 'r', value_parser = parse_remap)]
+    pub remap: Vec<Remap>,
+    /// Colour image topic [default: /camera/image_raw]; a name ending in /compressed is read as
+    /// sensor_msgs/CompressedImage.
+    #[arg(long)]
+    pub image_topic: Option<String>,
+    /// Read <image_topic>/compressed (sensor_msgs/CompressedImage, JPEG or PNG).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub compressed: Option<bool>,
+    /// Registered depth topic (sensor_msgs/Image 16UC1 mm or 32FC1 m), paired by stamp.
+    #[arg(long)]
+    pub depth_topic: Option<String>,
+    /// Largest image/depth stamp difference for a pair, ms [default: 50].
+    #[arg(long)]
+    pub sync_tolerance_ms: Option<f64>,
+    /// auto: the labeller with the policy's models (as `freespace label`); model: a segmenter.
+    #[arg(long, value_enum)]
+    pub method: Option<Method>,
+    /// Segmenter folder for --method model [default: the first in the models directory].
+    #[arg(long)]
+    pub segmenter: Option<PathBuf>,
+    /// Models directory [default: $FREESPACE_MODELS, else <repo>/models].
+    #[arg(long)]
+    pub models: Option<PathBuf>,
+    /// Worker threads, each with its own models [default: 1].
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Subscribe reliably instead of the sensor-data profile (best effort, keep last 1).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub reliable: Option<bool>,
+    /// Publish ~/overlay (rgb8, free space tinted green).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub overlay: Option<bool>,
+    /// Pixel cap per frame [default: 40000000].
+    #[arg(long)]
+    pub max_pixels: Option<usize>,
+    /// Seconds between statistics log lines, 0 = only at exit [default: 10].
+    #[arg(long)]
+    pub stats_period_s: Option<f64>,
+    /// Pipeline mode: default (geometric), paper, tsutsui.
+    #[arg(long)]
+    pub mode: Option<String>,
+    /// k-means clusters.
+    #[arg(long)]
+    pub k: Option<usize>,
+    /// Superpixel count.
+    #[arg(long)]
+    pub superpixels: Option<usize>,
+    /// Pipeline parameters as JSON (as `freespace label --params`).
+    #[arg(long)]
+    pub pipeline_params: Option<PathBuf>,
+    /// Depth model folder ("none" for none).
+    #[arg(long)]
+    pub depth_model: Option<String>,
+    /// Semantic-prior folder ("none" for none).
+    #[arg(long)]
+    pub semantic_prior: Option<String>,
+    /// Features folder ("none" for none).
+    #[arg(long)]
+    pub features: Option<String>,
+    /// Longer side of the working resolution [default: 512].
+    #[arg(long)]
+    pub work_size: Option<usize>,
+    /// Run the semantic prior once (no mirrored second run).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub no_flip: Option<bool>,
+    /// ONNX Runtime threads per session, 0 = from the cores [default: 0].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Local addresses DDS may use (repeatable; e.g. 127.0.0.1 for this host only)
+    /// [default: every interface].
+    #[arg(long)]
+    pub network: Vec<IpAddr>,
+}
+
+impl Ros2Args {
+    /// The parameters: defaults, then the file, then the flags given.
+    pub fn params(&self) -> Result<Params> {
+        let ns = self.namespace.clone().unwrap_or_else(|| "/".into());
+        let mut p = match &self.params_file {
+            Some(f) => params::from_file(f, &ns)?,
+            None => Params::default(),
+        };
+        macro_rules! set {
+            ($($f:ident),*) => { $( if let Some(v) = &self.$f { p.$f = v.clone(); } )* };
+        }
+        macro_rules! set_opt {
+            ($($f:ident),*) => { $( if let Some(v) = &self.$f { p.$f = Some(v.clone()); } )* };
+        }
+        set!(namespace, image_topic, compressed, sync_tolerance_ms, method, workers, reliable, overlay, max_pixels, stats_period_s, work_size, no_flip, threads);
+        set_opt!(depth_topic, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
+        if p.workers == 0 {
+            anyhow::bail!("workers must be at least 1");
+        }
+        Ok(p)
+    }
+
+    /// The node configuration.
+    pub fn config(&self) -> Result<NodeConfig> {
+        Ok(NodeConfig { params: self.params()?, remaps: self.remap.clone(), domain_id: self.domain_id, networks: self.network.clone() })
+    }
+}
+
+/// Runs the node until SIGINT or SIGTERM; then finishes the frames in flight, publishes them
+/// and leaves the graph.
+pub fn run(args: Ros2Args) -> Result<()> {
+    let config = args.config()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone()).context("installing the signal handler")?;
+    }
+    let stats = Arc::new(Stats::default());
+    node::run(&config, &stop, &stats, None)
+}

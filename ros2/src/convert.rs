@@ -1,0 +1,275 @@
+//! Input messages → [`RgbImage`] / [`DepthMap`] (every field checked: a bad frame is an
+//! [`InputError`], never a panic) and results → output messages.
+
+use std::io::Cursor;
+
+use freespace_core::image::{DepthMap, DepthScale, Mask, RgbImage};
+use serde_bytes::ByteBuf;
+use thiserror::Error;
+
+use crate::msg::{CompressedImage, Header, Image};
+
+/// Smallest accepted image side, pixels (as the HTTP server).
+pub const MIN_SIDE: usize = 16;
+
+/// Why an input frame was rejected. [`InputError::kind`] names the warning counter.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum InputError {
+    /// An encoding the node does not read.
+    #[error("encoding '{0}' is not supported (images: rgb8, bgr8, rgba8, bgra8, mono8; depth: 16UC1/mono16 in mm, 32FC1 in m)")]
+    Encoding(String),
+    /// `step` or `data` disagree with the size and encoding.
+    #[error("{0}")]
+    Layout(String),
+    /// Zero, below the minimum, or above the pixel cap.
+    #[error("{0}")]
+    Size(String),
+    /// A CompressedImage that does not decode.
+    #[error("compressed image ({format}) does not decode: {detail}")]
+    Compressed {
+        /// The message's `format`.
+        format: String,
+        /// The decoder's error.
+        detail: String,
+    },
+    /// Depth whose size differs from the image's.
+    #[error("depth is {dw}x{dh} but the image is {iw}x{ih}; publish depth registered to the colour camera")]
+    DepthSize {
+        /// Depth width.
+        dw: usize,
+        /// Depth height.
+        dh: usize,
+        /// Image width.
+        iw: usize,
+        /// Image height.
+        ih: usize,
+    },
+}
+
+impl InputError {
+    /// The counter this error increments.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::Encoding(_) => "bad_encoding",
+            Self::Layout(_) => "bad_layout",
+            Self::Size(_) => "bad_size",
+            Self::Compressed { .. } => "bad_compressed",
+            Self::DepthSize { .. } => "depth_size_mismatch",
+        }
+    }
+}
+
+/// Checks width and height against [`MIN_SIDE`] and `max_pixels`.
+pub fn check_size(width: usize, height: usize, max_pixels: usize) -> Result<(), InputError> {
+    if width < MIN_SIDE || height < MIN_SIDE {
+        return Err(InputError::Size(format!("image is {width}x{height}; both sides must be at least {MIN_SIDE} pixels")));
+    }
+    match width.checked_mul(height) {
+        Some(p) if p <= max_pixels => Ok(()),
+        _ => Err(InputError::Size(format!("image is {width}x{height}, more than the {max_pixels}-pixel cap (--max-pixels)"))),
+    }
+}
+
+/// Checks `step` and `data.len()` for `bytes_per_pixel`; returns the row length in bytes.
+fn check_layout(msg: &Image, bytes_per_pixel: usize) -> Result<usize, InputError> {
+    let (w, h, step) = (msg.width as usize, msg.height as usize, msg.step as usize);
+    let row = w * bytes_per_pixel;
+    if step < row {
+        return Err(InputError::Layout(format!("step {step} is shorter than a row ({w} px × {bytes_per_pixel} B = {row} B, {})", msg.encoding)));
+    }
+    let want = step.checked_mul(h).ok_or_else(|| InputError::Layout("step × height overflows".into()))?;
+    if msg.data.len() != want {
+        return Err(InputError::Layout(format!("data has {} bytes, step × height = {step} × {h} = {want}", msg.data.len())));
+    }
+    Ok(row)
+}
+
+/// The rows of `msg` without padding.
+fn rows(msg: &Image, row: usize) -> impl Iterator<Item = &[u8]> {
+    let step = (msg.step as usize).max(1);
+    msg.data.chunks_exact(step).map(move |r| &r[..row])
+}
+
+/// A `sensor_msgs/Image` (rgb8, bgr8, rgba8, bgra8, mono8/8UC1) as RGB.
+pub fn image_to_rgb(msg: &Image, max_pixels: usize) -> Result<RgbImage, InputError> {
+    let (w, h) = (msg.width as usize, msg.height as usize);
+    check_size(w, h, max_pixels)?;
+    let enc = msg.encoding.trim().to_ascii_lowercase();
+    let bpp = match enc.as_str() {
+        "rgb8" | "bgr8" | "8uc3" => 3,
+        "rgba8" | "bgra8" | "8uc4" => 4,
+        "mono8" | "8uc1" => 1,
+        _ => return Err(InputError::Encoding(msg.encoding.clone())),
+    };
+    let row = check_layout(msg, bpp)?;
+    let mut out = Vec::with_capacity(w * h * 3);
+    for r in rows(msg, row) {
+        match enc.as_str() {
+            "rgb8" => out.extend_from_slice(r),
+            // OpenCV's 8UC3 is BGR.
+            "bgr8" | "8uc3" => r.chunks_exact(3).for_each(|p| out.extend_from_slice(&[p[2], p[1], p[0]])),
+            "rgba8" => r.chunks_exact(4).for_each(|p| out.extend_from_slice(&p[..3])),
+            "bgra8" | "8uc4" => r.chunks_exact(4).for_each(|p| out.extend_from_slice(&[p[2], p[1], p[0]])),
+            _ => r.iter().for_each(|&v| out.extend_from_slice(&[v, v, v])),
+        }
+    }
+    RgbImage::from_raw(w, h, out).map_err(|e| InputError::Layout(e.to_string()))
+}
+
+/// A `sensor_msgs/CompressedImage` (JPEG or PNG, recognised by content) as RGB; the size is
+/// checked before the pixels are decoded.
+pub fn compressed_to_rgb(msg: &CompressedImage, max_pixels: usize) -> Result<RgbImage, InputError> {
+    let bad = |detail: String| InputError::Compressed { format: msg.format.clone(), detail };
+    let reader = image::ImageReader::new(Cursor::new(&msg.data[..])).with_guessed_format().map_err(|e| bad(e.to_string()))?;
+    if reader.format().is_none() {
+        return Err(bad("neither JPEG nor PNG data".into()));
+    }
+    let (w, h) = reader.into_dimensions().map_err(|e| bad(e.to_string()))?;
+    check_size(w as usize, h as usize, max_pixels)?;
+    let mut reader = image::ImageReader::new(Cursor::new(&msg.data[..])).with_guessed_format().map_err(|e| bad(e.to_string()))?;
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(w);
+    limits.max_image_height = Some(h);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| bad(e.to_string()))?.into_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    RgbImage::from_raw(w, h, img.into_raw()).map_err(|e| bad(e.to_string()))
+}
+
+/// A depth `sensor_msgs/Image`: 16UC1 (or mono16) in millimetres, 32FC1 in metres; 0, NaN and
+/// infinities are "no reading".
+pub fn image_to_depth(msg: &Image, max_pixels: usize) -> Result<DepthMap, InputError> {
+    let (w, h) = (msg.width as usize, msg.height as usize);
+    check_size(w, h, max_pixels)?;
+    let enc = msg.encoding.trim().to_ascii_lowercase();
+    let big = msg.is_bigendian != 0;
+    let mut out = Vec::with_capacity(w * h);
+    match enc.as_str() {
+        "16uc1" | "mono16" => {
+            let row = check_layout(msg, 2)?;
+            for r in rows(msg, row) {
+                out.extend(r.chunks_exact(2).map(|b| {
+                    let mm = if big { u16::from_be_bytes([b[0], b[1]]) } else { u16::from_le_bytes([b[0], b[1]]) };
+                    mm as f32 * 1e-3
+                }));
+            }
+        }
+        "32fc1" => {
+            let row = check_layout(msg, 4)?;
+            for r in rows(msg, row) {
+                out.extend(r.chunks_exact(4).map(|b| {
+                    let b = [b[0], b[1], b[2], b[3]];
+                    let m = if big { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) };
+                    if m.is_finite() && m > 0.0 { m } else { 0.0 }
+                }));
+            }
+        }
+        _ => return Err(InputError::Encoding(msg.encoding.clone())),
+    }
+    DepthMap::from_raw(w, h, out, DepthScale::Metric).map_err(|e| InputError::Layout(e.to_string()))
+}
+
+/// A mono8 image with the input's header.
+pub fn mono8(header: &Header, width: usize, height: usize, data: Vec<u8>) -> Image {
+    Image {
+        header: header.clone(),
+        height: height as u32,
+        width: width as u32,
+        encoding: "mono8".into(),
+        is_bigendian: 0,
+        step: width as u32,
+        data: ByteBuf::from(data),
+    }
+}
+
+/// The class-id mask: 0 not free, 1 free.
+pub fn mask_msg(header: &Header, mask: &Mask) -> Image {
+    mono8(header, mask.width(), mask.height(), mask.as_slice().iter().map(|&f| f as u8).collect())
+}
+
+/// The probability image: round(255 · P(free)).
+pub fn probability_msg(header: &Header, width: usize, height: usize, p_free: &[f32]) -> Image {
+    mono8(header, width, height, p_free.iter().map(|&p| (p.clamp(0.0, 1.0) * 255.0).round() as u8).collect())
+}
+
+/// The photo with free space tinted green (rgb8).
+pub fn overlay_msg(header: &Header, rgb: &RgbImage, mask: &Mask) -> Image {
+    let mut data = rgb.as_raw().to_vec();
+    for (px, &free) in data.chunks_exact_mut(3).zip(mask.as_slice()) {
+        if free {
+            px[0] /= 2;
+            px[1] = ((px[1] as u16 + 220) / 2) as u8;
+            px[2] /= 2;
+        }
+    }
+    Image {
+        header: header.clone(),
+        height: rgb.height() as u32,
+        width: rgb.width() as u32,
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: rgb.width() as u32 * 3,
+        data: ByteBuf::from(data),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(w: u32, h: u32, enc: &str, step: u32, data: Vec<u8>) -> Image {
+        Image { header: Header::default(), height: h, width: w, encoding: enc.into(), is_bigendian: 0, step, data: ByteBuf::from(data) }
+    }
+
+    #[test]
+    fn encodings_and_padding() {
+        // bgr8 with 2 bytes of row padding.
+        let mut data = Vec::new();
+        for y in 0..16u8 {
+            for x in 0..16u8 {
+                data.extend_from_slice(&[x, y, 7]);
+            }
+            data.extend_from_slice(&[0, 0]);
+        }
+        let rgb = image_to_rgb(&img(16, 16, "bgr8", 50, data), 1000).unwrap();
+        assert_eq!(rgb.get(3, 5), [7, 5, 3]);
+        let mono = image_to_rgb(&img(16, 16, "mono8", 16, (0..=255).collect()), 1000).unwrap();
+        assert_eq!(mono.get(1, 1), [17, 17, 17]);
+    }
+
+    #[test]
+    fn bad_frames_are_errors() {
+        let k = |r: Result<RgbImage, InputError>| r.unwrap_err().kind();
+        assert_eq!(k(image_to_rgb(&img(16, 16, "yuv422", 32, vec![0; 512]), 1000)), "bad_encoding");
+        assert_eq!(k(image_to_rgb(&img(16, 16, "rgb8", 47, vec![0; 47 * 16]), 1000)), "bad_layout");
+        assert_eq!(k(image_to_rgb(&img(16, 16, "rgb8", 48, vec![0; 100]), 1000)), "bad_layout");
+        assert_eq!(k(image_to_rgb(&img(0, 0, "rgb8", 0, vec![]), 1000)), "bad_size");
+        assert_eq!(k(image_to_rgb(&img(20000, 20000, "rgb8", 60000, vec![0; 10]), 40_000_000)), "bad_size");
+        assert_eq!(k(image_to_rgb(&img(u32::MAX, u32::MAX, "rgb8", u32::MAX, vec![]), usize::MAX)), "bad_layout");
+        let c = CompressedImage { header: Header::default(), format: "jpeg".into(), data: ByteBuf::from(vec![0xff, 0xd8, 0xff, 0xe0, 0, 16]) };
+        assert_eq!(k(compressed_to_rgb(&c, 1000)), "bad_compressed");
+    }
+
+    #[test]
+    fn depth_units() {
+        let mm: Vec<u8> = (0..256u16).flat_map(|i| (i * 10).to_le_bytes()).collect();
+        let d = image_to_depth(&img(16, 16, "16UC1", 32, mm), 1000).unwrap();
+        assert!((d.get(1, 0) - 0.010).abs() < 1e-6);
+        let m: Vec<u8> = (0..256).flat_map(|i| if i == 0 { f32::NAN } else { 1.5f32 }.to_le_bytes()).collect();
+        let d = image_to_depth(&img(16, 16, "32FC1", 64, m), 1000).unwrap();
+        assert_eq!((d.get(0, 0), d.get(2, 0)), (0.0, 1.5));
+    }
+
+    #[test]
+    fn compressed_png_decodes() {
+        let mut png = Vec::new();
+        image::RgbImage::from_pixel(20, 18, image::Rgb([1, 2, 3])).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        let c = CompressedImage { header: Header::default(), format: "png".into(), data: ByteBuf::from(png.clone()) };
+        let rgb = compressed_to_rgb(&c, 1000).unwrap();
+        assert_eq!((rgb.width(), rgb.height(), rgb.get(4, 4)), (20, 18, [1, 2, 3]));
+        let c = CompressedImage { data: ByteBuf::from(png[..png.len() / 2].to_vec()), ..c };
+        assert_eq!(compressed_to_rgb(&c, 1000).unwrap_err().kind(), "bad_compressed");
+        let c = CompressedImage { data: ByteBuf::from(png), ..c };
+        assert_eq!(compressed_to_rgb(&c, 100).unwrap_err().kind(), "bad_size");
+    }
+}

@@ -1,0 +1,664 @@
+//! The node: one receiving thread (DDS readers, decoding, depth pairing, publishing) and
+//! `workers` labelling threads, each with its own models, fed through a
+//! [`LatestSlot`](crate::slot::LatestSlot) of one frame.
+//!
+//! Frames are decoded at receipt (a bad one is a counted warning there and never reaches a
+//! worker); a frame arriving while every worker is busy replaces the waiting one (counted in
+//! `dropped_busy`). Results go back to the receiving thread, which publishes them with the
+//! input's header and wakes from its poll at once ([`mio1::Waker`]).
+
+use std::collections::VecDeque;
+use std::net::IpAddr;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use freespace_core::image::{DepthMap, Mask, RgbImage};
+use freespace_server::label::Labeller;
+use freespace_server::models::{self, Manifest, Role, SegmenterModel};
+use freespace_server::policy::{labeller_config, LabelRequest, ModelChoice};
+use freespace_server::runtime::SessionConfig;
+use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token, Waker};
+use ros2_client::dds::rustdds::DomainParticipantBuilder;
+use ros2_client::qos::{Durability, History, WhenFull};
+use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile, Subscription};
+
+use crate::convert::{self, InputError};
+use crate::msg::{self, CompressedImage, Header, Image, LabelInfo};
+use crate::names::{Remap, Resolver};
+use crate::params::{Method, Params, NODE_NAME};
+use crate::slot::LatestSlot;
+use crate::stats::{Snapshot, Stats};
+
+/// Depth frames kept for pairing.
+const DEPTH_HISTORY: usize = 16;
+/// `LabelInfo.threshold`: a pixel is `free` when P(free) ≥ 0.5 (the labeller's and the
+/// segmenter's arg-max decision).
+pub const THRESHOLD: f32 = 0.5;
+
+/// Everything the node needs to run.
+#[derive(Debug, Clone)]
+pub struct NodeConfig {
+    /// Parameters (file and flags merged).
+    pub params: Params,
+    /// Remapping rules.
+    pub remaps: Vec<Remap>,
+    /// DDS domain (ROS_DOMAIN_ID).
+    pub domain_id: u16,
+    /// Local addresses DDS may use (empty: every interface).
+    pub networks: Vec<IpAddr>,
+}
+
+/// The resolved topic names.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Topics {
+    /// Colour input.
+    pub image: String,
+    /// Whether `image` carries `sensor_msgs/CompressedImage`.
+    pub compressed: bool,
+    /// Depth input.
+    pub depth: Option<String>,
+    /// `~/mask`.
+    pub mask: String,
+    /// `~/probability`.
+    pub probability: String,
+    /// `~/label_info`.
+    pub label_info: String,
+    /// `~/overlay`.
+    pub overlay: String,
+}
+
+impl NodeConfig {
+    /// The topic names after namespace and remapping.
+    pub fn topics(&self) -> Topics {
+        let r = self.resolver();
+        let p = &self.params;
+        let mut image = r.topic(&p.image_topic);
+        let compressed = p.compressed || image.ends_with("/compressed");
+        if compressed && !image.ends_with("/compressed") {
+            // image_transport's naming: the base topic + `/compressed`.
+            image.push_str("/compressed");
+        }
+        Topics {
+            image,
+            compressed,
+            depth: p.depth_topic.as_deref().map(|d| r.topic(d)),
+            mask: r.topic("~/mask"),
+            probability: r.topic("~/probability"),
+            label_info: r.topic("~/label_info"),
+            overlay: r.topic("~/overlay"),
+        }
+    }
+
+    fn resolver(&self) -> Resolver {
+        Resolver::new(&self.params.namespace, NODE_NAME, &self.remaps)
+    }
+
+    /// The models directory.
+    pub fn models_dir(&self) -> PathBuf {
+        self.params.models.clone().unwrap_or_else(models::default_models_dir)
+    }
+}
+
+/// The policy request the parameters make: the same fields, defaults and rules as
+/// `freespace label` (so the node's masks equal the CLI's for the mode).
+pub fn label_request(p: &Params) -> Result<LabelRequest> {
+    let mode = match &p.mode {
+        Some(m) => Some(m.parse().map_err(|e| anyhow!("mode '{m}': {e}"))?),
+        None => None,
+    };
+    let params = match &p.pipeline_params {
+        Some(f) => Some(
+            serde_json::from_str(&std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?)
+                .with_context(|| format!("{} is not valid JSON", f.display()))?,
+        ),
+        None => None,
+    };
+    Ok(LabelRequest {
+        mode,
+        k: p.k,
+        superpixels: p.superpixels,
+        params,
+        sensor_depth: p.depth_topic.is_some(),
+        depth: ModelChoice::from_arg(p.depth_model.as_deref()),
+        semantic_prior: ModelChoice::from_arg(p.semantic_prior.as_deref()),
+        features: ModelChoice::from_arg(p.features.as_deref()),
+        work_long_side: Some(p.work_size),
+        flip: Some(!p.no_flip),
+        threads: p.threads,
+        concurrent_models: p.workers <= 1,
+    })
+}
+
+/// The first `segmenter`-role folder in `models_dir`.
+pub fn find_segmenter(models_dir: &Path) -> Option<PathBuf> {
+    models::discover(models_dir)
+        .into_iter()
+        .find(|d| Manifest::load(d).map(|m| m.role == Role::Segmenter).unwrap_or(false))
+}
+
+/// One frame for a worker.
+struct Frame {
+    header: Header,
+    rgb: RgbImage,
+    depth: Option<DepthMap>,
+    received: Instant,
+}
+
+/// A worker's result.
+struct Output {
+    header: Header,
+    mask: Mask,
+    /// P(free) per pixel when the method gives one (the segmenter); else the mask as 0/1.
+    probability: Option<Vec<f32>>,
+    rgb: Option<RgbImage>,
+    received: Instant,
+}
+
+enum Engine {
+    Auto(Box<Labeller>),
+    Model(Box<SegmenterModel>),
+}
+
+impl Engine {
+    fn load(config: &NodeConfig, log: &dyn Fn(String)) -> Result<Engine> {
+        let models_dir = config.models_dir();
+        match config.params.method {
+            Method::Auto => {
+                let resolved = labeller_config(&models_dir, &label_request(&config.params)?)?;
+                if let Some(w) = &resolved.warning {
+                    log(format!("warning: {w}"));
+                }
+                for n in &resolved.notes {
+                    log(format!("note: {n}"));
+                }
+                let l = Labeller::from_models_dir(&models_dir, resolved.config)
+                    .with_context(|| format!("loading the models from {} (run scripts/setup.sh, or pass --models DIR)", models_dir.display()))?;
+                Ok(Engine::Auto(Box::new(l)))
+            }
+            Method::Model => {
+                let dir = match &config.params.segmenter {
+                    Some(d) if d.is_dir() => d.clone(),
+                    Some(d) if models_dir.join(d).is_dir() => models_dir.join(d),
+                    Some(d) => bail!("segmenter folder {} not found (nor in {})", d.display(), models_dir.display()),
+                    None => find_segmenter(&models_dir).ok_or_else(|| {
+                        anyhow!("method model needs a segmenter-role model and {} has none; use method auto, or pass --segmenter DIR", models_dir.display())
+                    })?,
+                };
+                let s = SegmenterModel::open(&dir, &SessionConfig::with_threads(config.params.threads))
+                    .with_context(|| format!("loading the segmenter {}", dir.display()))?;
+                Ok(Engine::Model(Box::new(s)))
+            }
+        }
+    }
+
+    fn run(&mut self, f: &Frame) -> Result<(Mask, Option<Vec<f32>>)> {
+        match self {
+            Engine::Auto(l) => Ok((l.label(&f.rgb, f.depth.as_ref())?.mask, None)),
+            Engine::Model(s) => {
+                let seg = s.predict(&f.rgb)?;
+                Ok((seg.argmax, Some(seg.probability)))
+            }
+        }
+    }
+}
+
+/// A node started by [`start`].
+pub struct RunningNode {
+    stats: Arc<Stats>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Result<()>>>,
+    /// The topic names in use.
+    pub topics: Topics,
+}
+
+impl RunningNode {
+    /// The counters now.
+    pub fn stats(&self) -> Snapshot {
+        self.stats.snapshot()
+    }
+
+    /// Asks the node to stop (as SIGINT does) and waits for it.
+    pub fn stop(mut self) -> Result<()> {
+        self.stop.store(true, Ordering::SeqCst);
+        self.join_inner()
+    }
+
+    fn join_inner(&mut self) -> Result<()> {
+        match self.thread.take() {
+            Some(t) => t.join().map_err(|_| anyhow!("the node thread panicked"))?,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for RunningNode {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::SeqCst);
+        let _ = self.join_inner();
+    }
+}
+
+/// Starts the node on its own thread; returns once the models are loaded and the topics exist.
+pub fn start(config: NodeConfig) -> Result<RunningNode> {
+    let stats = Arc::new(Stats::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let topics = config.topics();
+    let (s, st) = (stats.clone(), stop.clone());
+    let thread = std::thread::Builder::new()
+        .name("freespace-ros2".into())
+        .spawn(move || run(&config, &st, &s, Some(ready_tx)))?;
+    let mut node = RunningNode { stats, stop, thread: Some(thread), topics };
+    match ready_rx.recv() {
+        Ok(()) => Ok(node),
+        Err(_) => {
+            node.join_inner()?;
+            bail!("the node stopped before it was ready")
+        }
+    }
+}
+
+fn log(line: String) {
+    eprintln!("freespace ros2: {line}");
+}
+
+fn topic(node: &mut Node, name: &str, ty: (&str, &str), qos: &QosProfile) -> Result<ros2_client::dds::rustdds::Topic> {
+    let n = Name::parse(name).map_err(|e| anyhow!("topic name '{name}': {e:?}"))?;
+    node.create_topic(&n, MessageTypeName::new(ty.0, ty.1), qos).map_err(|e| anyhow!("topic {name}: {e:?}"))
+}
+
+/// The sensor-data profile (best effort, keep last 1) or, with `reliable`, reliable keep-last 1.
+fn input_qos(reliable: bool) -> QosProfile {
+    let q = QosProfile::subscription_default();
+    if reliable { q.reliability_reliable(WhenFull::DEFAULT) } else { q }
+}
+
+/// Outputs: reliable, volatile, keep last 1; a full send window waits at most 20 ms.
+fn output_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::Wait(Duration::from_millis(20)))
+        .history(History::KeepLast { depth: 1 })
+}
+
+/// `~/label_info`: reliable, transient local (latched), keep last 1.
+fn latched_qos() -> QosProfile {
+    output_qos().durability(Durability::TransientLocal)
+}
+
+struct Pubs {
+    mask: Publisher<Image>,
+    probability: Publisher<Image>,
+    overlay: Option<Publisher<Image>>,
+    _label_info: Publisher<LabelInfo>,
+}
+
+impl Pubs {
+    fn publish(&self, out: Output, stats: &Stats) {
+        let (w, h) = (out.mask.width(), out.mask.height());
+        let mask = convert::mask_msg(&out.header, &out.mask);
+        let prob = match &out.probability {
+            Some(p) if p.len() == w * h => convert::probability_msg(&out.header, w, h, p),
+            _ => convert::mono8(&out.header, w, h, out.mask.as_slice().iter().map(|&f| if f { 255 } else { 0 }).collect()),
+        };
+        let overlay = match (&self.overlay, &out.rgb) {
+            (Some(_), Some(rgb)) => Some(convert::overlay_msg(&out.header, rgb, &out.mask)),
+            _ => None,
+        };
+        if self.mask.publish(mask).is_err() {
+            stats.warn("publish_failed");
+        } else {
+            Stats::inc(&stats.published);
+            stats.latency(out.received.elapsed().as_secs_f64() * 1e3);
+        }
+        if self.probability.publish(prob).is_err() {
+            stats.warn("publish_failed");
+        }
+        if let (Some(p), Some(m)) = (&self.overlay, overlay) {
+            if p.publish(m).is_err() {
+                stats.warn("publish_failed");
+            }
+        }
+    }
+}
+
+/// Pairs images with depth frames by nearest stamp within a tolerance.
+struct Pairing {
+    tolerance_ns: i64,
+    depths: VecDeque<(i64, DepthMap)>,
+    pending: Option<Frame>,
+}
+
+impl Pairing {
+    /// The depth nearest to `stamp`, if within the tolerance.
+    fn nearest(&self, stamp: i64) -> Option<&DepthMap> {
+        self.depths
+            .iter()
+            .map(|(t, d)| ((t - stamp).abs(), d))
+            .filter(|(dt, _)| *dt <= self.tolerance_ns)
+            .min_by_key(|(dt, _)| *dt)
+            .map(|(_, d)| d)
+    }
+
+    /// A frame with its depth, or `None` (kept pending, the older pending one is returned as
+    /// dropped in `.1`).
+    fn image(&mut self, mut f: Frame) -> (Option<Frame>, bool) {
+        match self.nearest(f.header.stamp.nanos()) {
+            Some(d) => {
+                f.depth = Some(d.clone());
+                (Some(f), false)
+            }
+            None => (None, self.pending.replace(f).is_some()),
+        }
+    }
+
+    fn depth(&mut self, stamp: i64, d: DepthMap) -> Option<Frame> {
+        if self.depths.len() == DEPTH_HISTORY {
+            self.depths.pop_front();
+        }
+        self.depths.push_back((stamp, d));
+        let p = self.pending.take()?;
+        match self.nearest(p.header.stamp.nanos()) {
+            Some(d) => Some(Frame { depth: Some(d.clone()), ..p }),
+            None => {
+                self.pending = Some(p);
+                None
+            }
+        }
+    }
+}
+
+enum Input {
+    Raw(Subscription<Image>),
+    Compressed(Subscription<CompressedImage>),
+}
+
+const IMAGE: Token = Token(1);
+const DEPTH: Token = Token(2);
+const WAKE: Token = Token(3);
+
+/// Runs the node until `stop` is set: loads one engine per worker, creates the topics, then
+/// receives, labels and publishes; on stop, finishes the frames in flight, publishes them and
+/// leaves the graph (drops the node). `ready` is told once the topics exist.
+pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Option<mpsc::Sender<()>>) -> Result<()> {
+    let p = &config.params;
+    let topics = config.topics();
+    let workers = p.workers.max(1);
+
+    // Workers first: a configuration that cannot load fails before the node joins the graph.
+    let slot: Arc<LatestSlot<Frame>> = Arc::new(LatestSlot::new());
+    let mut poll = Poll::new().context("mio poll")?;
+    let waker = Arc::new(Waker::new(poll.registry(), WAKE).context("mio waker")?);
+    let (out_tx, out_rx) = mpsc::channel::<Output>();
+    let (load_tx, load_rx) = mpsc::channel::<Result<()>>();
+    let mut handles = Vec::new();
+    for i in 0..workers {
+        let (slot, out_tx, load_tx, waker, stats, cfg) = (slot.clone(), out_tx.clone(), load_tx.clone(), waker.clone(), stats.clone(), config.clone());
+        let keep_rgb = p.overlay;
+        handles.push(std::thread::Builder::new().name(format!("freespace-ros2-worker-{i}")).spawn(move || {
+            let quiet = |_: String| {};
+            let mut engine = match Engine::load(&cfg, if i == 0 { &log } else { &quiet }) {
+                Ok(e) => {
+                    let _ = load_tx.send(Ok(()));
+                    e
+                }
+                Err(e) => {
+                    let _ = load_tx.send(Err(e));
+                    return;
+                }
+            };
+            while let Some(f) = slot.take() {
+                let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f)));
+                match res {
+                    Ok(Ok((mask, probability))) => {
+                        Stats::inc(&stats.processed);
+                        let out = Output { header: f.header, mask, probability, rgb: keep_rgb.then_some(f.rgb), received: f.received };
+                        if out_tx.send(out).is_err() {
+                            break;
+                        }
+                        let _ = waker.wake();
+                    }
+                    Ok(Err(e)) => {
+                        let n = stats.warn("label_failed");
+                        log(format!("warning: labelling frame {}.{:09} failed ({n} so far): {e:#}", f.header.stamp.sec, f.header.stamp.nanosec));
+                    }
+                    Err(_) => {
+                        let n = stats.warn("label_failed");
+                        log(format!("warning: the pipeline panicked on frame {}.{:09} ({n} so far); skipped", f.header.stamp.sec, f.header.stamp.nanosec));
+                    }
+                }
+            }
+        })?);
+    }
+    drop(out_tx);
+    drop(load_tx);
+    let t0 = Instant::now();
+    for _ in 0..workers {
+        match load_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                slot.close();
+                for h in handles {
+                    let _ = h.join();
+                }
+                return Err(e);
+            }
+            Err(_) => bail!("a worker stopped while loading its models"),
+        }
+    }
+    log(format!("{workers} worker(s) loaded their models in {:.1} s", t0.elapsed().as_secs_f64()));
+
+    // The graph.
+    let mut dpb = DomainParticipantBuilder::new(config.domain_id);
+    if !config.networks.is_empty() {
+        dpb = dpb.with_only_networks(config.networks.iter().copied());
+    }
+    let dp = dpb.build().map_err(|e| anyhow!("DDS participant on domain {}: {e:?}", config.domain_id))?;
+    let context = Context::from_domain_participant(dp).map_err(|e| anyhow!("ROS 2 context: {e:?}"))?;
+    let resolver = config.resolver();
+    let node_name = NodeName::new(&resolver.namespace, NODE_NAME).map_err(|e| anyhow!("node name in namespace '{}': {e:?}", resolver.namespace))?;
+    let mut node = context
+        .new_node(node_name, NodeOptions::new().enable_rosout(false))
+        .map_err(|e| anyhow!("creating the node: {e:?}"))?;
+    let in_qos = input_qos(p.reliable);
+    let mut input = if topics.compressed {
+        let t = topic(&mut node, &topics.image, msg::types::COMPRESSED_IMAGE, &in_qos)?;
+        Input::Compressed(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {}: {e:?}", topics.image))?)
+    } else {
+        let t = topic(&mut node, &topics.image, msg::types::IMAGE, &in_qos)?;
+        Input::Raw(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {}: {e:?}", topics.image))?)
+    };
+    let mut depth_sub: Option<Subscription<Image>> = match &topics.depth {
+        Some(d) => {
+            let t = topic(&mut node, d, msg::types::IMAGE, &in_qos)?;
+            Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {d}: {e:?}"))?)
+        }
+        None => None,
+    };
+    let out_qos = output_qos();
+    let mk = |node: &mut Node, name: &str| -> Result<Publisher<Image>> {
+        let t = topic(node, name, msg::types::IMAGE, &out_qos)?;
+        node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {name}: {e:?}"))
+    };
+    let label_info_topic = topic(&mut node, &topics.label_info, msg::types::LABEL_INFO, &latched_qos())?;
+    let label_info: Publisher<LabelInfo> = node
+        .create_publisher(&label_info_topic, None)
+        .map_err(|e| anyhow!("publishing {}: {e:?}", topics.label_info))?;
+    label_info
+        .publish(msg::label_info(THRESHOLD))
+        .map_err(|e| anyhow!("publishing {}: {e:?}", topics.label_info))?;
+    let pubs = Pubs {
+        mask: mk(&mut node, &topics.mask)?,
+        probability: mk(&mut node, &topics.probability)?,
+        overlay: if p.overlay { Some(mk(&mut node, &topics.overlay)?) } else { None },
+        _label_info: label_info,
+    };
+    match &mut input {
+        Input::Raw(s) => poll.registry().register(s, IMAGE, Interest::READABLE),
+        Input::Compressed(s) => poll.registry().register(s, IMAGE, Interest::READABLE),
+    }
+    .context("registering the image reader")?;
+    if let Some(s) = depth_sub.as_mut() {
+        poll.registry().register(s, DEPTH, Interest::READABLE).context("registering the depth reader")?;
+    }
+    log(format!(
+        "domain {}, node {}{}{NODE_NAME}: {} ({}{}) -> {}, {}, {}{}",
+        config.domain_id,
+        resolver.namespace,
+        if resolver.namespace == "/" { "" } else { "/" },
+        topics.image,
+        if topics.compressed { "CompressedImage" } else { "Image" },
+        topics.depth.as_deref().map(|d| format!(", depth {d}")).unwrap_or_default(),
+        topics.mask,
+        topics.probability,
+        topics.label_info,
+        if p.overlay { format!(", {}", topics.overlay) } else { String::new() },
+    ));
+    if let Some(r) = ready {
+        let _ = r.send(());
+    }
+
+    let mut pairing = Pairing { tolerance_ns: (p.sync_tolerance_ms * 1e6) as i64, depths: VecDeque::new(), pending: None };
+    let mut events = Events::with_capacity(16);
+    let period = (p.stats_period_s > 0.0).then(|| Duration::from_secs_f64(p.stats_period_s));
+    let mut last_stats = Instant::now();
+    let mut closing = false;
+    let warn = |e: &InputError, what: &str, stamp: &msg::Time| {
+        let n = stats.warn(e.kind());
+        // Every warning is counted; the first few of each kind and then every 100th are logged.
+        if n <= 3 || n % 100 == 0 {
+            log(format!("warning: {what} {}.{:09} rejected ({} #{n}): {e}", stamp.sec, stamp.nanosec, e.kind()));
+        }
+    };
+    let submit = |f: Frame| {
+        if slot.put(f).is_some() {
+            Stats::inc(&stats.dropped_busy);
+        }
+    };
+    loop {
+        if let Err(e) = poll.poll(&mut events, Some(Duration::from_millis(100))) {
+            if e.kind() != std::io::ErrorKind::Interrupted {
+                log(format!("warning: poll failed: {e}"));
+            }
+        }
+        if !closing && stop.load(Ordering::SeqCst) {
+            closing = true;
+            if slot.close().is_some() {
+                Stats::inc(&stats.dropped_busy);
+            }
+            log("stopping: finishing the frames in flight".into());
+        }
+        if !closing {
+            // Edge-triggered readers: take everything each round.
+            let mut frames: Vec<Frame> = Vec::new();
+            match &input {
+                Input::Raw(s) => loop {
+                    match s.take() {
+                        Ok(Some((m, _))) => {
+                            let received = Instant::now();
+                            Stats::inc(&stats.received);
+                            match convert::image_to_rgb(&m, p.max_pixels) {
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, received }),
+                                Err(e) => warn(&e, "image", &m.header.stamp),
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            stats.warn("bad_message");
+                            log(format!("warning: an image message could not be read: {e:?}"));
+                            break;
+                        }
+                    }
+                },
+                Input::Compressed(s) => loop {
+                    match s.take() {
+                        Ok(Some((m, _))) => {
+                            let received = Instant::now();
+                            Stats::inc(&stats.received);
+                            match convert::compressed_to_rgb(&m, p.max_pixels) {
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, received }),
+                                Err(e) => warn(&e, "compressed image", &m.header.stamp),
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            stats.warn("bad_message");
+                            log(format!("warning: a compressed image message could not be read: {e:?}"));
+                            break;
+                        }
+                    }
+                },
+            }
+            let mut paired: Vec<Frame> = Vec::new();
+            for f in frames {
+                if depth_sub.is_none() {
+                    paired.push(f);
+                } else {
+                    let (ready, dropped) = pairing.image(f);
+                    if dropped {
+                        Stats::inc(&stats.dropped_unpaired);
+                    }
+                    paired.extend(ready);
+                }
+            }
+            if let Some(s) = &depth_sub {
+                loop {
+                    match s.take() {
+                        Ok(Some((m, _))) => {
+                            Stats::inc(&stats.depth_received);
+                            match convert::image_to_depth(&m, p.max_pixels) {
+                                Ok(d) => paired.extend(pairing.depth(m.header.stamp.nanos(), d)),
+                                Err(e) => warn(&e, "depth", &m.header.stamp),
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            stats.warn("bad_message");
+                            log(format!("warning: a depth message could not be read: {e:?}"));
+                            break;
+                        }
+                    }
+                }
+            }
+            for f in paired {
+                if let Some(d) = &f.depth {
+                    if (d.width(), d.height()) != (f.rgb.width(), f.rgb.height()) {
+                        let e = InputError::DepthSize { dw: d.width(), dh: d.height(), iw: f.rgb.width(), ih: f.rgb.height() };
+                        warn(&e, "image", &f.header.stamp);
+                        continue;
+                    }
+                }
+                submit(f);
+            }
+        }
+        while let Ok(out) = out_rx.try_recv() {
+            pubs.publish(out, stats);
+        }
+        if let Some(period) = period {
+            if last_stats.elapsed() >= period {
+                last_stats = Instant::now();
+                log(stats.snapshot().line());
+            }
+        }
+        if closing && handles.iter().all(|h| h.is_finished()) {
+            for h in handles {
+                let _ = h.join();
+            }
+            while let Ok(out) = out_rx.try_recv() {
+                pubs.publish(out, stats);
+            }
+            break;
+        }
+    }
+    log(format!("stopped: {}", stats.snapshot().line()));
+    drop(pubs);
+    drop(input);
+    drop(depth_sub);
+    drop(node);
+    drop(context);
+    Ok(())
+}

@@ -1,0 +1,165 @@
+//! Node parameters: defaults, a ROS-style YAML file (`freespace: ros__parameters: {...}`, or
+//! `/**: ros__parameters:`), command-line flags over both.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::Deserialize;
+
+/// The node's name: outputs are `~/mask` = `/<namespace>/freespace/mask`.
+pub const NODE_NAME: &str = "freespace";
+
+/// How a frame is labelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// The unsupervised labeller with the policy's models for the mode (as `freespace label`).
+    Auto,
+    /// A `segmenter`-role model folder.
+    Model,
+}
+
+/// Every parameter, with its default. Field names are the YAML keys.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// Colour image topic (default `/camera/image_raw`; a name ending in `/compressed` is read
+    /// as `sensor_msgs/CompressedImage`).
+    pub image_topic: String,
+    /// Read `<image_topic>/compressed` (`sensor_msgs/CompressedImage`, JPEG or PNG).
+    pub compressed: bool,
+    /// Registered depth topic (16UC1 mm or 32FC1 m); none: the depth model, if any.
+    pub depth_topic: Option<String>,
+    /// Largest stamp difference for pairing a depth frame with an image, milliseconds (default 50).
+    pub sync_tolerance_ms: f64,
+    /// Node namespace (default `/`).
+    pub namespace: String,
+    /// `auto` (default) or `model`.
+    pub method: Method,
+    /// Segmenter folder for `method: model` (default: the first segmenter in the models directory).
+    pub segmenter: Option<PathBuf>,
+    /// Models directory (default: $FREESPACE_MODELS, else <repo>/models).
+    pub models: Option<PathBuf>,
+    /// Worker threads, each with its own models (default 1).
+    pub workers: usize,
+    /// Subscribe reliably instead of the sensor-data profile (best effort, keep last 1).
+    pub reliable: bool,
+    /// Publish `~/overlay` (rgb8).
+    pub overlay: bool,
+    /// Pixel cap per frame (default 40 000 000, as the HTTP server).
+    pub max_pixels: usize,
+    /// Seconds between statistics log lines (default 10; 0: only at exit).
+    pub stats_period_s: f64,
+    /// Pipeline mode: default (geometric), paper, tsutsui.
+    pub mode: Option<String>,
+    /// k-means clusters.
+    pub k: Option<usize>,
+    /// Superpixel count.
+    pub superpixels: Option<usize>,
+    /// JSON file of pipeline parameters (as `freespace label --params`).
+    pub pipeline_params: Option<PathBuf>,
+    /// Depth model folder ("none" for none; default the policy's).
+    pub depth_model: Option<String>,
+    /// Semantic-prior folder ("none" for none).
+    pub semantic_prior: Option<String>,
+    /// Features folder ("none" for none).
+    pub features: Option<String>,
+    /// Longer side of the working resolution (default 512).
+    pub work_size: usize,
+    /// Run the semantic prior once (no mirrored second run).
+    pub no_flip: bool,
+    /// ONNX Runtime threads per session (0: from the cores).
+    pub threads: usize,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Self {
+            image_topic: "/camera/image_raw".into(),
+            compressed: false,
+            depth_topic: None,
+            sync_tolerance_ms: 50.0,
+            namespace: "/".into(),
+            method: Method::Auto,
+            segmenter: None,
+            models: None,
+            workers: 1,
+            reliable: false,
+            overlay: false,
+            max_pixels: 40_000_000,
+            stats_period_s: 10.0,
+            mode: None,
+            k: None,
+            superpixels: None,
+            pipeline_params: None,
+            depth_model: None,
+            semantic_prior: None,
+            features: None,
+            work_size: 512,
+            no_flip: false,
+            threads: 0,
+        }
+    }
+}
+
+/// Reads the node's section of a ROS 2 parameter file: `freespace:` (or `/freespace:`, the
+/// namespaced `/ns/freespace:`, or the wildcard `/**:`) → `ros__parameters:`. Keys of the
+/// wildcard section are overridden by the node's own.
+pub fn from_yaml(text: &str, namespace: &str) -> Result<Params> {
+    let doc: serde_yaml::Value = serde_yaml::from_str(text).context("not YAML")?;
+    let map = doc.as_mapping().context("the file is not a mapping of node names")?;
+    let ns = namespace.trim_matches('/');
+    let own = [NODE_NAME.to_string(), format!("/{NODE_NAME}"), format!("/{ns}/{NODE_NAME}"), format!("{ns}/{NODE_NAME}")];
+    let mut merged = serde_yaml::Mapping::new();
+    let mut found = false;
+    for names in [vec!["/**".to_string()], own.to_vec()] {
+        for (k, v) in map {
+            let Some(k) = k.as_str() else { continue };
+            if !names.iter().any(|n| n == k) {
+                continue;
+            }
+            let params = v
+                .get("ros__parameters")
+                .with_context(|| format!("section '{k}' has no 'ros__parameters' mapping"))?;
+            let params = params.as_mapping().with_context(|| format!("'{k}: ros__parameters' is not a mapping"))?;
+            for (pk, pv) in params {
+                merged.insert(pk.clone(), pv.clone());
+            }
+            found = true;
+        }
+    }
+    if !found {
+        bail!("no '{NODE_NAME}:' (or '/**:') section with 'ros__parameters:'");
+    }
+    serde_yaml::from_value(serde_yaml::Value::Mapping(merged)).context("in ros__parameters")
+}
+
+/// [`from_yaml`] on a file.
+pub fn from_file(path: &Path, namespace: &str) -> Result<Params> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    from_yaml(&text, namespace).with_context(|| format!("parameter file {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn yaml_layout() {
+        let p = from_yaml(
+            "/**:\n  ros__parameters:\n    workers: 3\n    overlay: true\nfreespace:\n  ros__parameters:\n    image_topic: /cam/rgb\n    workers: 2\n    method: auto\n    depth_topic: /cam/depth\n",
+            "/",
+        )
+        .unwrap();
+        assert_eq!(p.image_topic, "/cam/rgb");
+        assert_eq!(p.workers, 2);
+        assert!(p.overlay);
+        assert_eq!(p.depth_topic.as_deref(), Some("/cam/depth"));
+        assert_eq!(p.max_pixels, 40_000_000);
+        let e = from_yaml("freespace:\n  ros__parameters:\n    image_topik: x\n", "/").unwrap_err();
+        assert!(format!("{e:#}").contains("image_topik"), "{e:#}");
+        assert!(from_yaml("other:\n  ros__parameters: {}\n", "/").is_err());
+        let p = from_yaml("/robot/freespace:\n  ros__parameters:\n    k: 4\n", "/robot").unwrap();
+        assert_eq!(p.k, Some(4));
+    }
+}

@@ -1,0 +1,172 @@
+#!/usr/bin/env python3
+"""The other side of ros2/tests/interop.rs: an independent DDS implementation (Eclipse Cyclone
+DDS, PyPI `cyclonedds`) talking to the freespace ROS 2 node with the ROS 2 wire types.
+
+  --check                       exit 0 when cyclonedds imports, 3 when it does not
+  --plan PLAN.json --out DIR    run the plan, write DIR/result.json and DIR/mask_<i>.bin
+
+The plan (written by the Rust test) lists topics and steps. A step publishes messages; a step
+with `"await": i` republishes every 0.5 s until the mask stamped like good frame i arrives (best
+effort input may lose the first frames before discovery completes). The run fails after the
+plan's `timeout_s`. Received masks are written raw (`data` bytes) with their headers; the
+latched LabelInfo is read by a transient-local reader.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+
+def check():
+    try:
+        import cyclonedds.idl  # noqa: F401
+        import cyclonedds.domain  # noqa: F401
+    except Exception as e:  # noqa: BLE001
+        print(f"cyclonedds cannot be imported: {e}", file=sys.stderr)
+        return 3
+    return 0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--check", action="store_true")
+    ap.add_argument("--plan")
+    ap.add_argument("--out")
+    a = ap.parse_args()
+    if a.check:
+        sys.exit(check())
+
+    from cyclonedds.core import Policy, Qos
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.idl import IdlStruct
+    from cyclonedds.idl.types import float32, int32, sequence, uint8, uint16, uint32
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+    from cyclonedds.util import duration
+
+    @dataclass
+    class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
+        sec: int32 = 0
+        nanosec: uint32 = 0
+
+    @dataclass
+    class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
+        stamp: Time = field(default_factory=Time)
+        frame_id: str = ""
+
+    @dataclass
+    class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
+        header: Header = field(default_factory=Header)
+        height: uint32 = 0
+        width: uint32 = 0
+        encoding: str = ""
+        is_bigendian: uint8 = 0
+        step: uint32 = 0
+        # ROS's uint8[]; a bytes value serialises as is (iterating it gives the ints).
+        data: sequence[uint8] = b""
+
+    @dataclass
+    class CompressedImage(IdlStruct, typename="sensor_msgs::msg::dds_::CompressedImage_"):
+        header: Header = field(default_factory=Header)
+        format: str = ""
+        data: sequence[uint8] = b""
+
+    @dataclass
+    class VisionClass(IdlStruct, typename="vision_msgs::msg::dds_::VisionClass_"):
+        class_id: uint16 = 0
+        class_name: str = ""
+
+    @dataclass
+    class LabelInfo(IdlStruct, typename="vision_msgs::msg::dds_::LabelInfo_"):
+        header: Header = field(default_factory=Header)
+        class_map: sequence[VisionClass] = field(default_factory=list)
+        threshold: float32 = 0.0
+
+    plan = json.load(open(a.plan))
+    os.makedirs(a.out, exist_ok=True)
+    dp = DomainParticipant(plan["domain"])
+    best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.Durability.Volatile)
+    reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10), Policy.Durability.Volatile)
+    latched = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(1), Policy.Durability.TransientLocal)
+
+    def dds(name):
+        return "rt" + name
+
+    writers = {}
+
+    def writer(topic, kind):
+        if topic not in writers:
+            t = Topic(dp, dds(topic), CompressedImage if kind == "compressed" else Image)
+            writers[topic] = DataWriter(dp, t, qos=best_effort)
+        return writers[topic]
+
+    mask_reader = DataReader(dp, Topic(dp, dds(plan["mask_topic"]), Image), qos=reliable)
+    info_reader = DataReader(dp, Topic(dp, dds(plan["label_info_topic"]), LabelInfo), qos=latched)
+
+    def message(m):
+        h = Header(stamp=Time(sec=m["sec"], nanosec=m["nanosec"]), frame_id=m.get("frame_id", ""))
+        data = open(m["file"], "rb").read() if m.get("file") else b""
+        if "truncate" in m:
+            data = data[: m["truncate"]]
+        if m["kind"] == "compressed":
+            return CompressedImage(header=h, format=m.get("format", "jpeg"), data=data)
+        return Image(header=h, height=m["height"], width=m["width"], encoding=m["encoding"],
+                     is_bigendian=0, step=m["step"], data=data)
+
+    masks = {}
+    label_infos = []
+
+    def drain():
+        for s in mask_reader.take(N=100):
+            key = (s.header.stamp.sec, s.header.stamp.nanosec)
+            if key not in masks:
+                i = len(masks)
+                path = os.path.join(a.out, f"mask_{i}.bin")
+                with open(path, "wb") as f:
+                    f.write(bytes(s.data))
+                masks[key] = {"sec": key[0], "nanosec": key[1], "frame_id": s.header.frame_id,
+                              "width": s.width, "height": s.height, "encoding": s.encoding,
+                              "is_bigendian": s.is_bigendian, "step": s.step, "file": path}
+        for s in info_reader.take(N=10):
+            label_infos.append({"sec": s.header.stamp.sec, "frame_id": s.header.frame_id,
+                                "class_map": [[c.class_id, c.class_name] for c in s.class_map],
+                                "threshold": s.threshold})
+
+    deadline = time.time() + plan["timeout_s"]
+    for step in plan["steps"]:
+        msgs = [message(m) for m in step["messages"]]
+        want = step.get("await")
+        while True:
+            for m, spec in zip(msgs, step["messages"]):
+                writer(spec["topic"], spec["kind"]).write(m)
+                time.sleep(step.get("gap_s", 0.0))
+            if want is None:
+                break
+            t_next = time.time() + 0.5
+            while time.time() < t_next:
+                drain()
+                if (want["sec"], want["nanosec"]) in masks:
+                    break
+                time.sleep(0.01)
+            if (want["sec"], want["nanosec"]) in masks:
+                break
+            if time.time() > deadline:
+                print(f"timed out waiting for the mask of stamp {want}", file=sys.stderr)
+                break
+        if time.time() > deadline:
+            break
+    t_end = time.time() + 5
+    while not label_infos and time.time() < t_end:
+        drain()
+        time.sleep(0.05)
+    drain()
+    json.dump({"masks": list(masks.values()), "label_info": label_infos},
+              open(os.path.join(a.out, "result.json"), "w"), indent=1)
+
+
+if __name__ == "__main__":
+    main()
