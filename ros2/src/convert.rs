@@ -121,8 +121,17 @@ pub fn image_to_rgb(msg: &Image, max_pixels: usize) -> Result<RgbImage, InputErr
 pub fn compressed_to_rgb(msg: &CompressedImage, max_pixels: usize) -> Result<RgbImage, InputError> {
     let bad = |detail: String| InputError::Compressed { format: msg.format.clone(), detail };
     let reader = image::ImageReader::new(Cursor::new(&msg.data[..])).with_guessed_format().map_err(|e| bad(e.to_string()))?;
-    if reader.format().is_none() {
-        return Err(bad("neither JPEG nor PNG data".into()));
+    match reader.format() {
+        None => return Err(bad("neither JPEG nor PNG data".into())),
+        // JPEG decoders fill a truncated scan with grey instead of failing: require the
+        // end-of-image marker (trailing zero padding allowed).
+        Some(image::ImageFormat::Jpeg) => {
+            let end = msg.data.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+            if !msg.data[..end].ends_with(&[0xFF, 0xD9]) {
+                return Err(bad("truncated JPEG (no end-of-image marker)".into()));
+            }
+        }
+        Some(_) => {}
     }
     let (w, h) = reader.into_dimensions().map_err(|e| bad(e.to_string()))?;
     check_size(w as usize, h as usize, max_pixels)?;
@@ -248,6 +257,12 @@ mod tests {
         assert_eq!(k(image_to_rgb(&img(u32::MAX, u32::MAX, "rgb8", u32::MAX, vec![]), usize::MAX)), "bad_layout");
         let c = CompressedImage { header: Header::default(), format: "jpeg".into(), data: ByteBuf::from(vec![0xff, 0xd8, 0xff, 0xe0, 0, 16]) };
         assert_eq!(k(compressed_to_rgb(&c, 1000)), "bad_compressed");
+        let mut jpeg = Vec::new();
+        image::RgbImage::from_pixel(32, 32, image::Rgb([9, 99, 199])).write_to(&mut Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+        let c = CompressedImage { data: ByteBuf::from(jpeg.clone()), ..c };
+        assert_eq!(compressed_to_rgb(&c, 10_000).unwrap().width(), 32);
+        let c = CompressedImage { data: ByteBuf::from(jpeg[..jpeg.len() - 40].to_vec()), ..c };
+        assert_eq!(k(compressed_to_rgb(&c, 10_000)), "bad_compressed");
     }
 
     #[test]

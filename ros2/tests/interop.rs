@@ -1,0 +1,275 @@
+//! Interoperability with an independent DDS implementation: Eclipse Cyclone DDS (PyPI
+//! `cyclonedds`, driven by tests/ros2_interop.py) publishes `sensor_msgs/Image` frames to the
+//! node and reads `~/mask` and the latched `~/label_info` back, on loopback only, in a domain of
+//! its own. Skipped (with a `SKIP` line) when `cyclonedds` cannot be imported, unless
+//! FREESPACE_REQUIRE_ROS2_INTEROP=1.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use freespace_core::image::RgbImage;
+use freespace_core::scene::{render, SceneParams};
+use freespace_ros2::node::{self, label_request, NodeConfig};
+use freespace_ros2::params::Params;
+use freespace_server::label::Labeller;
+use freespace_server::policy::labeller_config;
+use serde_json::{json, Value};
+
+const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_interop.py");
+
+/// Cyclone DDS on 127.0.0.1 only, unicast discovery to the local participants.
+const CYCLONE_LOOPBACK: &str = r#"<CycloneDDS><Domain id="any"><General><Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex><Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"#;
+
+/// Whether the interop tests can run; `false` means skip (after printing why).
+fn cyclonedds_available(name: &str) -> bool {
+    let ok = Command::new("python3").arg(SCRIPT).arg("--check").status().map(|s| s.success());
+    let why = match ok {
+        Ok(true) => return true,
+        Ok(false) => "the Python package cyclonedds cannot be imported (pip install cyclonedds)".to_string(),
+        Err(e) => format!("python3 cannot be run ({e})"),
+    };
+    if std::env::var("FREESPACE_REQUIRE_ROS2_INTEROP").is_ok_and(|v| v == "1") {
+        panic!("{name}: FREESPACE_REQUIRE_ROS2_INTEROP=1 but {why}");
+    }
+    eprintln!("SKIP {name}: {why}");
+    false
+}
+
+/// A domain of this test run, 100–199 (clear of domain 0 and of a parallel run with another
+/// pid); `offset` 0 or 1 keeps this file's two tests apart.
+fn domain(offset: u16) -> u16 {
+    100 + (std::process::id() % 50) as u16 * 2 + offset
+}
+
+fn config(models: &Path, domain_id: u16, params: Params) -> NodeConfig {
+    NodeConfig {
+        params: Params { models: Some(models.to_path_buf()), stats_period_s: 0.0, ..params },
+        remaps: Vec::new(),
+        domain_id,
+        networks: vec!["127.0.0.1".parse().unwrap()],
+    }
+}
+
+/// Runs the script on `plan`; returns result.json.
+fn run_script(dir: &Path, plan: &Value) -> Value {
+    let plan_path = dir.join("plan.json");
+    std::fs::write(&plan_path, serde_json::to_vec_pretty(plan).unwrap()).unwrap();
+    let xml = dir.join("cyclonedds.xml");
+    std::fs::write(&xml, CYCLONE_LOOPBACK).unwrap();
+    let out = dir.join("out");
+    let mut child = Command::new("python3")
+        .arg(SCRIPT)
+        .arg("--plan")
+        .arg(&plan_path)
+        .arg("--out")
+        .arg(&out)
+        .env("CYCLONEDDS_URI", format!("file://{}", xml.display()))
+        .spawn()
+        .expect("python3 runs");
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(90) {
+            let _ = child.kill();
+            panic!("the Cyclone DDS script ran past 90 s");
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "the Cyclone DDS script failed: {status}");
+    serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap()
+}
+
+fn write_rgb(dir: &Path, name: &str, rgb: &RgbImage) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, rgb.as_raw()).unwrap();
+    p
+}
+
+fn raw_image(topic: &str, file: &Path, w: usize, h: usize, encoding: &str, step: usize, sec: i32, frame_id: &str) -> Value {
+    json!({"topic": topic, "kind": "raw", "file": file, "width": w, "height": h, "encoding": encoding,
+           "step": step, "sec": sec, "nanosec": 250_000_000, "frame_id": frame_id})
+}
+
+fn mask_of<'a>(result: &'a Value, sec: i32) -> Option<&'a Value> {
+    result["masks"].as_array().unwrap().iter().find(|m| m["sec"] == sec && m["nanosec"] == 250_000_000)
+}
+
+fn check_label_info(result: &Value) {
+    let infos = result["label_info"].as_array().unwrap();
+    assert!(!infos.is_empty(), "no LabelInfo received (transient local)");
+    let i = &infos[0];
+    assert_eq!(i["class_map"], json!([[0, "not_free"], [1, "free"]]));
+    assert_eq!(i["threshold"].as_f64(), Some(0.5));
+}
+
+/// The installed models when the default ones are there, else an empty folder (RGB-only
+/// labeller): the byte-equality check holds either way.
+fn models_dir(tmp: &Path) -> PathBuf {
+    let installed = freespace_server::models::default_models_dir();
+    if installed.is_dir() {
+        eprintln!("models: {}", installed.display());
+        installed
+    } else {
+        let empty = tmp.join("no-models");
+        std::fs::create_dir_all(&empty).unwrap();
+        eprintln!("models: none installed, RGB-only labeller");
+        empty
+    }
+}
+
+#[test]
+fn masks_over_cyclonedds_equal_freespace_label() {
+    let name = "masks_over_cyclonedds_equal_freespace_label";
+    if !cyclonedds_available(name) {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let models = models_dir(tmp.path());
+    let params = Params::default();
+    let (w, h) = (640, 480);
+    let frames: Vec<RgbImage> = (0..3).map(|seed| render(&SceneParams { width: w, height: h, seed, ..Default::default() }).rgb).collect();
+
+    // What `freespace label` gives for these frames: the same policy request and labeller.
+    let resolved = labeller_config(&models, &label_request(&params).unwrap()).unwrap();
+    let mut labeller = Labeller::from_models_dir(&models, resolved.config).unwrap();
+    let expected: Vec<Vec<u8>> = frames
+        .iter()
+        .map(|f| labeller.label(f, None).unwrap().mask.as_slice().iter().map(|&b| b as u8).collect())
+        .collect();
+    drop(labeller);
+
+    let running = node::start(config(&models, domain(0), params)).unwrap();
+    assert_eq!(running.topics.mask, "/freespace/mask");
+    let steps: Vec<Value> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| {
+            let file = write_rgb(tmp.path(), &format!("frame{i}.rgb"), f);
+            let sec = 1000 + i as i32;
+            json!({"messages": [raw_image("/camera/image_raw", &file, w, h, "rgb8", w * 3, sec, &format!("camera_{i}"))],
+                   "await": {"sec": sec, "nanosec": 250_000_000}})
+        })
+        .collect();
+    let result = run_script(
+        tmp.path(),
+        &json!({"domain": domain(0), "timeout_s": 60, "mask_topic": "/freespace/mask",
+                "label_info_topic": "/freespace/label_info", "steps": steps}),
+    );
+    let stats = running.stats();
+    running.stop().unwrap();
+    eprintln!("node: {}", stats.line());
+    for (i, want) in expected.iter().enumerate() {
+        let sec = 1000 + i as i32;
+        let m = mask_of(&result, sec).unwrap_or_else(|| panic!("no mask stamped {sec}.25 received: {result}"));
+        assert_eq!(m["frame_id"], format!("camera_{i}"));
+        assert_eq!((m["width"].as_u64(), m["height"].as_u64(), m["step"].as_u64()), (Some(w as u64), Some(h as u64), Some(w as u64)));
+        assert_eq!(m["encoding"], "mono8");
+        let got = std::fs::read(m["file"].as_str().unwrap()).unwrap();
+        assert!(got == *want, "frame {i}: the mask over DDS differs from freespace label's ({} of {} pixels)", got.iter().zip(want).filter(|(a, b)| a != b).count(), want.len());
+        let free = want.iter().filter(|&&v| v == 1).count();
+        assert!(free > 0 && free < want.len(), "frame {i}: a degenerate mask ({free} free pixels) proves little");
+    }
+    check_label_info(&result);
+    assert_eq!(stats.warnings.values().sum::<u64>(), 0, "{stats:?}");
+}
+
+#[test]
+fn bad_input_is_counted_and_the_next_frame_processed() {
+    let name = "bad_input_is_counted_and_the_next_frame_processed";
+    if !cyclonedds_available(name) {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    // RGB-only with sensor depth: fast, and exercises the depth pairing.
+    let models = tmp.path().join("no-models");
+    std::fs::create_dir_all(&models).unwrap();
+    let (w, h) = (160, 120);
+    let scene = render(&SceneParams { width: w, height: h, seed: 7, ..Default::default() });
+    let rgb = write_rgb(tmp.path(), "good.rgb", &scene.rgb);
+    let mm: Vec<u8> = scene.depth.as_slice().iter().flat_map(|&m| ((m * 1000.0).round().clamp(0.0, 65535.0) as u16).to_le_bytes()).collect();
+    let depth = tmp.path().join("good.depth");
+    std::fs::write(&depth, &mm).unwrap();
+    let small_depth = tmp.path().join("small.depth");
+    std::fs::write(&small_depth, vec![0x10u8; 32 * 32 * 2]).unwrap();
+    let short = tmp.path().join("short.rgb");
+    std::fs::write(&short, vec![0u8; 100]).unwrap();
+
+    let img = "/camera/image_raw";
+    let dep = "/camera/depth/image_raw";
+    let good = |sec: i32| {
+        json!({"messages": [raw_image(dep, &depth, w, h, "16UC1", w * 2, sec, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, sec, "cam")],
+               "await": {"sec": sec, "nanosec": 250_000_000}})
+    };
+    let bad = |m: Value| json!({"messages": [m.clone(), m.clone(), m], "gap_s": 0.05});
+    let d = domain(1);
+    let params = Params { depth_topic: Some(dep.into()), ..Params::default() };
+    let running = node::start(config(&models, d, params)).unwrap();
+    let result = run_script(
+        tmp.path(),
+        &json!({"domain": d, "timeout_s": 60, "mask_topic": "/freespace/mask", "label_info_topic": "/freespace/label_info",
+                "steps": [
+                    good(100),
+                    bad(raw_image(img, &rgb, w, h / 2, "yuv9", w * 2, 101, "cam")),
+                    bad(raw_image(img, &rgb, w, h, "rgb8", w * 3 - 1, 102, "cam")),
+                    bad(raw_image(img, &short, w, h, "bgr8", w * 3, 103, "cam")),
+                    bad(raw_image(img, &short, 0, 0, "rgb8", 0, 104, "cam")),
+                    bad(raw_image(img, &short, 20000, 20000, "rgb8", 60000, 105, "cam")),
+                    bad(raw_image(dep, &short, w, h, "16UC1", w * 2, 106, "depth")),
+                    {"messages": [raw_image(dep, &small_depth, 32, 32, "16UC1", 64, 107, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, 107, "cam")], "gap_s": 0.1},
+                    good(110),
+                ]}),
+    );
+    let stats = running.stats();
+    running.stop().unwrap();
+    eprintln!("node (raw): {}", stats.line());
+    assert!(mask_of(&result, 100).is_some(), "first good frame: {result}");
+    assert!(mask_of(&result, 110).is_some(), "the good frame after the bad ones was not processed: {stats:?}");
+    for kind in ["bad_encoding", "bad_layout", "bad_size", "depth_size_mismatch"] {
+        assert!(stats.warnings_of(kind) >= 1, "no {kind} warning counted: {stats:?}");
+    }
+    assert!(stats.warnings_of("bad_layout") >= 2, "step and data-length mismatches: {stats:?}");
+    assert!(stats.warnings_of("bad_size") >= 2, "zero-size and huge: {stats:?}");
+    for sec in 101..=107 {
+        assert!(mask_of(&result, sec).is_none(), "a mask was published for bad frame {sec}");
+    }
+    check_label_info(&result);
+
+    // CompressedImage: a truncated JPEG is a warning, the next JPEG a mask.
+    let mut jpeg = Vec::new();
+    image::RgbImage::from_raw(w as u32, h as u32, scene.rgb.as_raw().to_vec())
+        .unwrap()
+        .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)
+        .unwrap();
+    let jpeg_file = tmp.path().join("good.jpg");
+    std::fs::write(&jpeg_file, &jpeg).unwrap();
+    let topic = "/camera/image_raw/compressed";
+    let compressed = |sec: i32, truncate: Option<usize>| {
+        let mut m = json!({"topic": topic, "kind": "compressed", "file": jpeg_file, "format": "jpeg", "sec": sec, "nanosec": 250_000_000, "frame_id": "cam"});
+        if let Some(t) = truncate {
+            m["truncate"] = json!(t);
+        }
+        m
+    };
+    let d = domain(1);
+    let running = node::start(config(&models, d, Params { compressed: true, ..Params::default() })).unwrap();
+    assert_eq!(running.topics.image, topic);
+    let result = run_script(
+        tmp.path(),
+        &json!({"domain": d, "timeout_s": 60, "mask_topic": "/freespace/mask", "label_info_topic": "/freespace/label_info",
+                "steps": [
+                    {"messages": [compressed(200, None)], "await": {"sec": 200, "nanosec": 250_000_000}},
+                    bad(compressed(201, Some(jpeg.len() / 3))),
+                    bad(compressed(202, Some(0))),
+                    {"messages": [compressed(210, None)], "await": {"sec": 210, "nanosec": 250_000_000}},
+                ]}),
+    );
+    let stats = running.stats();
+    running.stop().unwrap();
+    eprintln!("node (compressed): {}", stats.line());
+    assert!(mask_of(&result, 210).is_some(), "the JPEG after the truncated ones was not processed: {stats:?}");
+    assert!(stats.warnings_of("bad_compressed") >= 2, "truncated and empty JPEGs: {stats:?}");
+    assert!(mask_of(&result, 201).is_none() && mask_of(&result, 202).is_none());
+}
