@@ -4,6 +4,9 @@ DDS, PyPI `cyclonedds`) talking to the freespace ROS 2 node with the ROS 2 wire 
 
   --check                       exit 0 when cyclonedds imports, 3 when it does not
   --plan PLAN.json --out DIR    run the plan, write DIR/result.json and DIR/mask_<i>.bin
+  --stream STREAM.json          publish one frame at a fixed rate with increasing stamps for a
+                                while, count the masks that come back, print a JSON summary
+                                (the measurement in ros2/README.md)
 
 The plan (written by the Rust test) lists topics and steps. A step publishes messages; a step
 with `"await": i` republishes every 0.5 s until the mask stamped like good frame i arrives (best
@@ -35,6 +38,7 @@ def main():
     ap.add_argument("--check", action="store_true")
     ap.add_argument("--plan")
     ap.add_argument("--out")
+    ap.add_argument("--stream")
     a = ap.parse_args()
     if a.check:
         sys.exit(check())
@@ -86,8 +90,7 @@ def main():
         class_map: sequence[VisionClass] = field(default_factory=list)
         threshold: float32 = 0.0
 
-    plan = json.load(open(a.plan))
-    os.makedirs(a.out, exist_ok=True)
+    plan = json.load(open(a.plan or a.stream))
     dp = DomainParticipant(plan["domain"])
     best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.Durability.Volatile)
     reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10), Policy.Durability.Volatile)
@@ -96,6 +99,35 @@ def main():
     def dds(name):
         return "rt" + name
 
+    if a.stream:
+        f = plan["frame"]
+        w = DataWriter(dp, Topic(dp, dds(f["topic"]), Image), qos=best_effort)
+        r = DataReader(dp, Topic(dp, dds(plan["mask_topic"]), Image), qos=reliable)
+        data = open(f["file"], "rb").read()
+        period = 1.0 / plan["rate_hz"]
+        t0 = time.time()
+        sent = got = 0
+        first = last = None
+        while time.time() - t0 < plan["seconds"]:
+            t = time.time()
+            ns = int(t * 1e9)
+            w.write(Image(header=Header(stamp=Time(sec=ns // 10**9, nanosec=ns % 10**9), frame_id="cam"),
+                          height=f["height"], width=f["width"], encoding="rgb8", step=f["width"] * 3, data=data))
+            sent += 1
+            while True:
+                n = len(r.take(N=100))
+                if n:
+                    got += n
+                    last = time.time()
+                    first = first or last
+                if time.time() >= t + period:
+                    break
+                time.sleep(0.002)
+        rate = (got - 1) / (last - first) if got > 1 else 0.0
+        print(json.dumps({"sent": sent, "sent_hz": sent / plan["seconds"], "masks": got, "mask_hz": rate}))
+        return
+
+    os.makedirs(a.out, exist_ok=True)
     writers = {}
 
     def writer(topic, kind):
