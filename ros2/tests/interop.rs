@@ -88,12 +88,13 @@ fn write_rgb(dir: &Path, name: &str, rgb: &RgbImage) -> PathBuf {
     p
 }
 
+#[allow(clippy::too_many_arguments)]
 fn raw_image(topic: &str, file: &Path, w: usize, h: usize, encoding: &str, step: usize, sec: i32, frame_id: &str) -> Value {
     json!({"topic": topic, "kind": "raw", "file": file, "width": w, "height": h, "encoding": encoding,
            "step": step, "sec": sec, "nanosec": 250_000_000, "frame_id": frame_id})
 }
 
-fn mask_of<'a>(result: &'a Value, sec: i32) -> Option<&'a Value> {
+fn mask_of(result: &Value, sec: i32) -> Option<&Value> {
     result["masks"].as_array().unwrap().iter().find(|m| m["sec"] == sec && m["nanosec"] == 250_000_000)
 }
 
