@@ -35,6 +35,9 @@ enum Command {
     SelfTrain(self_train::SelfTrainArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(serve::ServeArgs),
+    /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability
+    /// and a latched LabelInfo out (see ros2/README.md).
+    Ros2(freespace_ros2::cli::Ros2Args),
     /// Model provisioning and checks.
     Models {
         #[command(subcommand)]
@@ -60,6 +63,7 @@ fn main() -> Result<()> {
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),
+        Command::Ros2(a) => freespace_ros2::cli::run(a).context("freespace ros2"),
         Command::Models { command } => models::run(command),
         Command::Onnx { command } => onnx::run(command),
     }
