@@ -11,6 +11,7 @@ pub mod efficientnet;
 pub mod export;
 pub mod fixtures;
 pub mod import;
+pub mod info;
 pub mod install;
 pub mod proto;
 pub mod quantize;

@@ -3,16 +3,14 @@
 //! quantize, EfficientNet builder) and `freespace_labeller` (models, hub).
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use freespace_core::image::RgbImage;
 use freespace_labeller::batch::collect_images;
 use freespace_labeller::eval::{read_rgb, read_stem_list};
 use freespace_labeller::hub;
-use freespace_labeller::models::{self, AnyModel, Manifest};
-use freespace_labeller::runtime::{self, SessionConfig};
+use freespace_labeller::models::check::{check_models, CheckOptions};
+use freespace_labeller::models;
 use freespace_onnx::import::import_shared;
 use freespace_onnx::install::{install as install_models, install_vit, HubOptions, InstallOptions};
 use freespace_onnx::{efficientnet, quantize, vit};
@@ -319,119 +317,10 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
-fn check(
-    models_dir: &Path,
-    threads: usize,
-    size: &str,
-    runs: usize,
-    long_side: Option<u32>,
-) -> Result<()> {
-    let (w, h) = parse_size(size)?;
-    let lib = runtime::init()?;
-    println!(
-        "ONNX Runtime: {} ({} intra-op threads)",
-        lib.display(),
-        if threads == 0 {
-            "auto".to_string()
-        } else {
-            threads.to_string()
-        }
-    );
-    let dirs = models::discover(models_dir);
-    if dirs.is_empty() {
-        bail!(
-            "no model folders (with {}) in {}; run scripts/setup.sh",
-            models::MANIFEST_FILE,
-            models_dir.display()
-        );
-    }
-    let mut img = RgbImage::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
-            img.put(
-                x,
-                y,
-                [
-                    (x * 255 / w) as u8,
-                    (y * 255 / h) as u8,
-                    ((x + y) % 256) as u8,
-                ],
-            );
-        }
-    }
-    let config = SessionConfig::with_threads(threads);
-    let mut failed = 0;
-    for dir in dirs {
-        let label = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let t0 = Instant::now();
-        let mut model = match AnyModel::open(&dir, &config) {
-            Ok(m) => m,
-            Err(e) => {
-                println!("\n{label}: FAILED to load: {e}");
-                failed += 1;
-                continue;
-            }
-        };
-        let load_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let handle = model.handle();
-        handle.set_long_side(long_side);
-        let manifest: Manifest = handle.manifest().clone();
-        let plan = handle.plan(w, h);
-        println!(
-            "\n{} [{}] {}",
-            handle.name(),
-            manifest.role.as_str(),
-            handle.model_path().display()
-        );
-        println!("  inputs:  {}", handle.input_descriptions().join("; "));
-        println!("  outputs: {}", handle.output_descriptions().join("; "));
-        println!(
-            "  uses input '{}' -> tensor [1,3,{},{}] (image area {}x{}), outputs {:?}",
-            manifest.input.name,
-            plan.tensor_h,
-            plan.tensor_w,
-            plan.content_w,
-            plan.content_h,
-            manifest.output_names()
-        );
-        let first = Instant::now();
-        match model.predict_summary(&img) {
-            Ok(summary) => {
-                let first_ms = first.elapsed().as_secs_f64() * 1e3;
-                let mut inf = Vec::new();
-                let mut total = Vec::new();
-                for _ in 0..runs {
-                    let t = Instant::now();
-                    if let Err(e) = model.predict_summary(&img) {
-                        println!("  FAILED: {e}");
-                        failed += 1;
-                        break;
-                    }
-                    total.push(t.elapsed().as_secs_f64() * 1e3);
-                    inf.push(model.handle().timing().inference_ms);
-                }
-                let mean = |v: &[f64]| {
-                    if v.is_empty() {
-                        f64::NAN
-                    } else {
-                        v.iter().sum::<f64>() / v.len() as f64
-                    }
-                };
-                println!("  result:  {summary}");
-                println!(
-                    "  timing:  load {load_ms:.0} ms, first run {first_ms:.0} ms, then {:.1} ms per image ({:.1} ms inference), mean of {runs}",
-                    mean(&total), mean(&inf)
-                );
-            }
-            Err(e) => {
-                println!("  FAILED: {e}");
-                failed += 1;
-            }
-        }
-    }
+fn check(models_dir: &Path, threads: usize, size: &str, runs: usize, long_side: Option<u32>) -> Result<()> {
+    let (width, height) = parse_size(size)?;
+    let opts = CheckOptions { threads, width, height, runs, long_side };
+    let failed = check_models(models_dir, &opts, &mut |line| println!("{line}"))?;
     if failed > 0 {
         bail!("{failed} model(s) failed");
     }

@@ -11,6 +11,7 @@
 //! Every loader checks the session's inputs and outputs against the manifest when it opens
 //! the model and reports a [`ModelError`] that lists what the model really has.
 
+pub mod check;
 pub mod manifest;
 pub mod preprocess;
 
