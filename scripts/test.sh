@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole test suite, as CI and the Dockerfile's test stage run it:
 #   1. scripts/setup.sh (idempotent: ONNX Runtime, release build, models);
-#   2. test-only tools: the wasm32 target, the Python `rosbags` writer for robot-log fixtures;
+#   2. test-only tools: the wasm32 target, the Python `rosbags` writer for robot-log fixtures,
+#      PyPI `cyclonedds` (an independent DDS implementation the ROS 2 node is tested against);
 #   3. `cargo test --workspace --release` (reuses the release build) and the wasm32 build;
 #   4. the headless-Chromium end-to-end test of the browser demo (FREESPACE_SKIP_BROWSER=1 skips it);
 #   5. a summary: what ran, what was skipped and why (tests that need data or models that are not
@@ -31,6 +32,12 @@ if ! "$PYTHON" -c "import rosbags, PIL" >/dev/null 2>&1; then
     echo "test.sh: installing the rosbags fixture writer (PyPI)"
     "$PYTHON" -m pip install --quiet "rosbags==0.11.9" pillow
 fi
+if ! "$PYTHON" -c "import cyclonedds" >/dev/null 2>&1; then
+    echo "test.sh: installing Eclipse Cyclone DDS for the ROS 2 interoperability tests (PyPI)"
+    "$PYTHON" -m pip install --quiet "cyclonedds==11.0.1"
+fi
+# The ROS 2 node's tests against Cyclone DDS (loopback only) fail instead of skipping.
+export FREESPACE_REQUIRE_ROS2_INTEROP="${FREESPACE_REQUIRE_ROS2_INTEROP:-1}"
 
 LOG_DIR="$REPO/target/test-logs"
 mkdir -p "$LOG_DIR"
