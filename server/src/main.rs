@@ -1,7 +1,6 @@
 //! `freespace` command-line entry point.
 
 mod commands;
-mod http;
 mod self_train;
 mod train_cmd;
 
@@ -13,6 +12,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use freespace_core::image::RgbImage;
+use freespace_server::http;
 use freespace_server::models::{self, manifest::presets, AnyModel, Manifest};
 use freespace_server::onnx::{self, vit, OnnxModel};
 use freespace_server::runtime::{self, SessionConfig};

@@ -54,7 +54,7 @@ pub fn run(a: ServeArgs) -> Result<(), ServeError> {
         .try_init();
     let config = ServeConfig {
         addr: a.addr,
-        models_dir: a.models.unwrap_or_else(freespace_server::models::default_models_dir),
+        models_dir: a.models.unwrap_or_else(crate::models::default_models_dir),
         web_dir: a.web.unwrap_or_else(super::default_web_dir),
         threads: a.threads,
         workers: a.workers,

@@ -8,7 +8,7 @@
 //! queue is answered `503` with `Retry-After`. Every request gets an id (`x-request-id`, taken
 //! from the request when it has one) that tags its log lines.
 //!
-//! [`Labeller`]: freespace_server::label::Labeller
+//! [`Labeller`]: crate::label::Labeller
 
 pub mod cli;
 pub mod decode;
@@ -129,8 +129,8 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         None => worker::find_segmenter(&config.models_dir),
         Some(name) => {
             let path = config.models_dir.join(name);
-            let ok = freespace_server::models::Manifest::load(&path)
-                .map(|m| m.role == freespace_server::models::Role::Segmenter)
+            let ok = crate::models::Manifest::load(&path)
+                .map(|m| m.role == crate::models::Role::Segmenter)
                 .unwrap_or(false);
             if !ok {
                 return Err(ServeError::Segmenter {
