@@ -287,10 +287,13 @@ pub fn density(cloud: &PointCloud, intrinsics: &Intrinsics, p: &DaspParams) -> (
 /// per pixel, where pixel-level diffusion needs hundreds of rows to build up error, so the
 /// diffusion runs on `b × b` blocks holding about 0.35 expected seeds each (the reference
 /// implementation also diffuses on a coarser level); a block that rounds to several seeds gets
-/// them at the centres of its densest sub-blocks. At least one seed is returned.
+/// them at the centres of its densest sub-blocks. At least one seed is returned, and at most one
+/// per pixel: the density is capped at 1 (NaN counts as 0), since a superpixel cannot be smaller
+/// than a pixel and very far or degenerate depth (a metric radius at 10¹⁰ m) would otherwise ask
+/// for billions of seeds.
 pub fn seeds_error_diffusion(width: usize, height: usize, rho: &[f32], depth_m: &[f32]) -> Vec<Seed> {
     let n_px = width * height;
-    let clamped: Vec<f32> = rho[..n_px].iter().map(|&v| v.max(0.0)).collect();
+    let clamped: Vec<f32> = rho[..n_px].iter().map(|&v| if v > 0.0 { v.min(1.0) } else { 0.0 }).collect();
     let total = sum_f64(&clamped);
     let mean = (total / n_px.max(1) as f64).max(1e-12);
     let b = ((0.35 / mean).sqrt().round() as usize).clamp(1, width.max(height).max(1));
@@ -321,10 +324,10 @@ pub fn seeds_error_diffusion(width: usize, height: usize, rho: &[f32], depth_m: 
         for k in 0..gw {
             let gx = if ltr { k } else { gw - 1 - k };
             let v = mass[gy * gw + gx] + err_cur[gx + 1];
-            let count = if v >= 0.5 { (v + 0.5).floor() as usize } else { 0 };
+            let (x0, y0) = (gx * b, gy * b);
+            let (x1, y1) = ((x0 + b).min(width), (y0 + b).min(height));
+            let count = if v >= 0.5 { ((v + 0.5).floor() as usize).min((x1 - x0) * (y1 - y0)) } else { 0 };
             if count > 0 {
-                let (x0, y0) = (gx * b, gy * b);
-                let (x1, y1) = ((x0 + b).min(width), (y0 + b).min(height));
                 place_in_block(x0, y0, x1, y1, count, width, rho, |x, y| seeds.push(seed_at(x, y)));
             }
             let e = v - count as f32;
