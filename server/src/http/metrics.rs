@@ -1,5 +1,6 @@
 //! Prometheus text exposition, hand-rolled: request counts by route and status, latency
-//! histograms per route and per pipeline stage, queue depth and busy workers.
+//! histograms per route and per pipeline stage, queue depth and busy workers, open, refused and
+//! timed-out connections.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -41,6 +42,14 @@ pub struct Metrics {
     pub busy: AtomicI64,
     /// Jobs refused because the queue was full.
     pub rejected: AtomicU64,
+    /// Connections being served.
+    pub connections_open: AtomicI64,
+    /// Connections accepted and served.
+    pub connections_accepted: AtomicU64,
+    /// Connections closed at once because `--max-connections` were open.
+    pub connections_refused: AtomicU64,
+    /// Connections closed by a timeout, by kind (`header`, `keep_alive`, `close`, `shutdown`).
+    connections_closed: Mutex<BTreeMap<&'static str, u64>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -52,6 +61,11 @@ impl Metrics {
     pub fn request(&self, route: &str, status: u16, secs: f64) {
         *lock(&self.requests).entry((route.to_string(), status)).or_default() += 1;
         lock(&self.latency).entry(route.to_string()).or_default().observe(secs);
+    }
+
+    /// Counts one connection closed by the server for `reason` (see [`Metrics`]'s field docs).
+    pub fn connection_closed(&self, reason: &'static str) {
+        *lock(&self.connections_closed).entry(reason).or_default() += 1;
     }
 
     /// Records one stage duration (milliseconds).
@@ -109,6 +123,11 @@ impl Metrics {
                 "Workers whose models are loaded.",
                 ready as i64,
             ),
+            (
+                "freespace_connections_open",
+                "Connections being served.",
+                self.connections_open.load(Ordering::Relaxed),
+            ),
         ];
         for (name, help, v) in gauges {
             let _ = writeln!(s, "# HELP {name} {help}\n# TYPE {name} gauge\n{name} {v}");
@@ -118,6 +137,28 @@ impl Metrics {
             "# HELP freespace_rejected_total Requests answered 503 because the queue was full.\n# TYPE freespace_rejected_total counter\nfreespace_rejected_total {}",
             self.rejected.load(Ordering::Relaxed)
         );
+        let counters = [
+            (
+                "freespace_connections_accepted_total",
+                "Connections accepted and served.",
+                self.connections_accepted.load(Ordering::Relaxed),
+            ),
+            (
+                "freespace_connections_refused_total",
+                "Connections closed at once because --max-connections were open.",
+                self.connections_refused.load(Ordering::Relaxed),
+            ),
+        ];
+        for (name, help, v) in counters {
+            let _ = writeln!(s, "# HELP {name} {help}\n# TYPE {name} counter\n{name} {v}");
+        }
+        let _ = writeln!(
+            s,
+            "# HELP freespace_connections_closed_total Connections the server closed: header (no complete request head within --header-timeout), keep_alive (idle past --keep-alive-timeout), close (did not finish closing), shutdown (still open when --shutdown-grace ran out).\n# TYPE freespace_connections_closed_total counter"
+        );
+        for (reason, n) in lock(&self.connections_closed).iter() {
+            let _ = writeln!(s, "freespace_connections_closed_total{{reason=\"{reason}\"}} {n}");
+        }
         s
     }
 }

@@ -15,9 +15,12 @@ use freespace_core::pipeline::Mode;
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use super::error::{ApiError, ErrorBody};
+use super::error::{echo, ApiError, ErrorBody};
 use super::worker::{no_segmenter, Method, Scores, SegmentJob, Timings};
-use super::{AppState, RequestId};
+use super::{AppState, BodyRead, RequestId};
+
+/// Longest value of a text field (`k`, `mode`, ...), bytes: every valid value is a few bytes.
+pub const MAX_TEXT_FIELD: usize = 1024;
 
 /// The multipart form of `POST /segment` (documentation only).
 #[derive(Debug, ToSchema)]
@@ -95,9 +98,9 @@ pub struct SegmentResponse {
 
 fn multipart_error(e: MultipartError) -> ApiError {
     if e.status().as_u16() == 413 {
-        ApiError::too_large("body_too_large", format!("request body too large: {}", e.body_text()))
+        ApiError::too_large("body_too_large", format!("request body too large: {}", echo(&e.body_text())))
     } else {
-        ApiError::bad_request("bad_multipart", format!("malformed multipart body: {}", e.body_text()))
+        ApiError::bad_request("bad_multipart", format!("malformed multipart body: {}", echo(&e.body_text())))
     }
 }
 
@@ -109,7 +112,7 @@ where
         Ok(x) if x >= lo && x <= hi => Ok(x),
         _ => Err(ApiError::unprocessable(
             "bad_field",
-            format!("field '{name}' must be a number in {lo}..={hi}, got '{v}'"),
+            format!("field '{name}' must be a number in {lo}..={hi}, got '{}'", echo(v)),
         )),
     }
 }
@@ -127,6 +130,23 @@ struct Form {
     include_depth: Option<bool>,
 }
 
+/// A text field's value, read up to [`MAX_TEXT_FIELD`] bytes (a longer one is refused unread).
+async fn read_text(name: &str, mut field: axum::extract::multipart::Field<'_>) -> Result<String, ApiError> {
+    let mut buf = Vec::new();
+    while let Some(chunk) = field.chunk().await.map_err(multipart_error)? {
+        if buf.len() + chunk.len() > MAX_TEXT_FIELD {
+            return Err(ApiError::unprocessable(
+                "bad_field",
+                format!("field '{name}' is longer than {MAX_TEXT_FIELD} bytes; it takes a short value"),
+            ));
+        }
+        buf.extend_from_slice(&chunk);
+    }
+    String::from_utf8(buf).map_err(|_| {
+        ApiError::unprocessable("bad_field", format!("field '{name}' is not UTF-8 text"))
+    })
+}
+
 async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
     let mut f = Form::default();
     let mut seen: Vec<String> = Vec::new();
@@ -138,7 +158,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
         if seen.contains(&name) {
             return Err(ApiError::bad_request(
                 "duplicate_field",
-                format!("field '{name}' is given twice"),
+                format!("field '{}' is given twice", echo(&name)),
             ));
         }
         seen.push(name.clone());
@@ -152,14 +172,14 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                 }
             }
             "method" | "k" | "mode" | "superpixels" | "label_ignore" | "include_depth" => {
-                let v = field.text().await.map_err(multipart_error)?;
+                let v = read_text(&name, field).await?;
                 let v = v.trim().to_string();
                 match name.as_str() {
                     "method" => {
                         f.method = Some(match v.as_str() {
                             "auto" => Method::Auto,
                             "model" => Method::Model,
-                            _ => return Err(ApiError::unprocessable("bad_field", format!("method must be 'auto' or 'model', got '{v}'"))),
+                            _ => return Err(ApiError::unprocessable("bad_field", format!("method must be 'auto' or 'model', got '{}'", echo(&v)))),
                         })
                     }
                     "k" => f.k = Some(parse("k", &v, 2usize, 16)?),
@@ -173,7 +193,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                             _ => {
                                 return Err(ApiError::unprocessable(
                                     "bad_field",
-                                    format!("mode must be 'geometric', 'paper' or 'tsutsui', got '{v}'"),
+                                    format!("mode must be 'geometric', 'paper' or 'tsutsui', got '{}'", echo(&v)),
                                 ))
                             }
                         })
@@ -182,7 +202,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                         f.include_depth = Some(match v.as_str() {
                             "true" | "1" | "yes" => true,
                             "false" | "0" | "no" => false,
-                            _ => return Err(ApiError::unprocessable("bad_field", format!("include_depth must be true or false, got '{v}'"))),
+                            _ => return Err(ApiError::unprocessable("bad_field", format!("include_depth must be true or false, got '{}'", echo(&v)))),
                         })
                     }
                 }
@@ -190,7 +210,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
             other => {
                 return Err(ApiError::bad_request(
                     "unknown_field",
-                    format!("unknown field '{other}'; expected image, label, depth, method, k, mode, superpixels, label_ignore, include_depth"),
+                    format!("unknown field '{}'; expected image, label, depth, method, k, mode, superpixels, label_ignore, include_depth", echo(other)),
                 ))
             }
         }
@@ -206,15 +226,17 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
     responses(
         (status = 200, description = "The mask and what produced it (JSON; with `Accept: image/png` the bare mask PNG)", body = SegmentResponse),
         (status = 400, description = "Malformed multipart, missing, unknown or duplicate field", body = ErrorBody),
+        (status = 408, description = "The body did not arrive within --body-timeout (or the request within --request-timeout)", body = ErrorBody),
         (status = 413, description = "Body larger than --max-body-bytes or image larger than --max-pixels", body = ErrorBody),
         (status = 415, description = "Not multipart/form-data, or an image that is not JPEG/PNG", body = ErrorBody),
         (status = 422, description = "Corrupt/truncated image, zero-size or tiny image, label/depth of another size, 8-bit depth, bad field value, no segmenter for method=model", body = ErrorBody),
-        (status = 503, description = "Queue full: retry after `Retry-After` seconds", body = ErrorBody),
+        (status = 503, description = "Queue full, --max-uploads in progress, or not done within --request-timeout: retry after `Retry-After` seconds", body = ErrorBody),
     )
 )]
 pub async fn segment(
     State(st): State<Arc<AppState>>,
     Extension(RequestId(id)): Extension<RequestId>,
+    body_read: Option<Extension<BodyRead>>,
     headers: HeaderMap,
     mp: Result<Multipart, MultipartRejection>,
 ) -> Result<Response, ApiError> {
@@ -226,7 +248,7 @@ pub async fn segment(
     if !ctype.to_ascii_lowercase().starts_with("multipart/form-data") {
         return Err(ApiError::unsupported(
             "wrong_content_type",
-            format!("POST /segment takes multipart/form-data, got '{ctype}'"),
+            format!("POST /segment takes multipart/form-data, got '{}'", echo(ctype)),
         ));
     }
     let declared = headers
@@ -244,13 +266,39 @@ pub async fn segment(
             ));
         }
     }
+    // Uploads are held in memory: at most --max-uploads of them (each up to --max-body-bytes).
+    let _upload = st.uploads.clone().try_acquire_owned().map_err(|_| {
+        st.metrics.rejected.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        ApiError::overloaded(
+            format!(
+                "{} uploads are in progress (--max-uploads); retry shortly",
+                st.config.max_uploads
+            ),
+            1,
+        )
+    })?;
     let mp = mp.map_err(|e| {
         ApiError::bad_request(
             "bad_multipart",
-            format!("multipart/form-data without a valid boundary: {e}"),
+            format!("multipart/form-data without a valid boundary: {}", echo(&e.to_string())),
         )
     })?;
-    let form = read_form(mp).await?;
+    let form = match st.config.timeouts.body {
+        Some(limit) => tokio::time::timeout(limit, read_form(mp)).await.map_err(|_| {
+            ApiError::new(
+                axum::http::StatusCode::REQUEST_TIMEOUT,
+                "body_timeout",
+                format!(
+                    "the upload did not arrive within {} s (--body-timeout); send it faster, or ask for a longer limit",
+                    limit.as_secs_f64()
+                ),
+            )
+        })??,
+        None => read_form(mp).await?,
+    };
+    if let Some(Extension(BodyRead(done))) = body_read {
+        done.store(true, std::sync::atomic::Ordering::SeqCst);
+    }
     let image = form
         .image
         .ok_or_else(|| ApiError::bad_request("missing_field", "field 'image' (the photo, JPEG or PNG) is required"))?;
@@ -302,8 +350,8 @@ pub async fn segment(
         if let Ok(v) = HeaderValue::from_str(&format!("{free:.6}")) {
             hs.insert("x-free-fraction", v);
         }
-        if let Some(m) = &out.metrics {
-            if let Ok(v) = HeaderValue::from_str(&format!("{:.6}", m.iou)) {
+        if let Some(iou) = out.metrics.as_ref().and_then(|m| m.iou) {
+            if let Ok(v) = HeaderValue::from_str(&format!("{iou:.6}")) {
                 hs.insert("x-iou", v);
             }
         }

@@ -60,19 +60,36 @@ pub struct SegmentJob {
     pub want_depth: bool,
 }
 
-/// Metrics against the label.
+/// Metrics against the label. With no scored pixel (the whole label is `label_ignore`) every
+/// ratio is `null` and `notes` says why: `freespace_core::metrics` scores an empty comparison
+/// as perfect (1.0), which would read as a result.
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct Scores {
     /// Intersection over union of the free-space class.
-    pub iou: f64,
+    pub iou: Option<f64>,
     /// Precision.
-    pub precision: f64,
+    pub precision: Option<f64>,
     /// Recall.
-    pub recall: f64,
+    pub recall: Option<f64>,
     /// F1.
-    pub f1: f64,
+    pub f1: Option<f64>,
     /// Scored pixels (not ignored).
     pub pixels: u64,
+}
+
+impl Scores {
+    /// The scores of `c`; `None` ratios when it counts no pixel.
+    pub fn of(c: &freespace_core::metrics::Confusion) -> Scores {
+        let scored = c.total() > 0;
+        let r = |v: f64| scored.then_some(v);
+        Scores {
+            iou: r(c.iou()),
+            precision: r(c.precision()),
+            recall: r(c.recall()),
+            f1: r(c.f1()),
+            pixels: c.total(),
+        }
+    }
 }
 
 /// Milliseconds per stage (0 when a stage did not run).
@@ -375,7 +392,7 @@ impl Worker {
             .map(|b| decode::depth(b, self.limits, size))
             .transpose()?;
         t.decode_ms = ms(t0);
-        let (mask, depth, models, notes) = match job.method {
+        let (mask, depth, models, mut notes) = match job.method {
             Method::Auto => {
                 let mut params = self.labeller.config().params.clone();
                 if let Some(k) = job.k {
@@ -427,13 +444,13 @@ impl Worker {
             Some((gt, ignore)) => {
                 let c = confusion(&mask, gt, ignore.as_ref())
                     .map_err(|e| ApiError::unprocessable("size_mismatch", e.to_string()))?;
-                Some(Scores {
-                    iou: c.iou(),
-                    precision: c.precision(),
-                    recall: c.recall(),
-                    f1: c.f1(),
-                    pixels: c.total(),
-                })
+                if c.total() == 0 {
+                    notes.push(format!(
+                        "metrics are null: every label pixel has the label_ignore value {}, so no pixel was scored",
+                        job.label_ignore.map(|v| v.to_string()).unwrap_or_default()
+                    ));
+                }
+                Some(Scores::of(&c))
             }
             None => None,
         };
