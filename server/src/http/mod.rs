@@ -199,6 +199,8 @@ pub struct AppState {
     pub segmenter: Option<String>,
     /// Permits for `POST /segment` requests in progress (`--max-uploads`).
     pub uploads: Arc<tokio::sync::Semaphore>,
+    /// Roles of the default pipeline that no installed model fills (see [`Ready::degraded`]).
+    pub missing_roles: Vec<crate::policy::MissingRole>,
 }
 
 /// The request id, in the request's extensions.
@@ -250,6 +252,11 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         .as_deref()
         .and_then(Path::file_name)
         .map(|n| n.to_string_lossy().into_owned());
+    let roles = crate::policy::RoleModels::installed(&config.models_dir);
+    let missing_roles = roles.missing();
+    if let Some(w) = roles.warning(&config.models_dir) {
+        eprintln!("warning: {w}");
+    }
     let pool = Pool::start(
         PoolConfig {
             models_dir: config.models_dir.clone(),
@@ -271,6 +278,7 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         config,
         segmenter,
         uploads,
+        missing_roles,
     }))
 }
 
@@ -504,6 +512,12 @@ pub struct Ready {
     pub notes: Vec<String>,
     /// Segmenter for `method=model`, if installed.
     pub segmenter: Option<String>,
+    /// `true` when depth or the semantic prior has no model, so `method=auto` runs a weaker
+    /// pipeline. Readiness stays 200: the server works, only less well (`missing_roles` says
+    /// what is missing and `freespace models install` fills it).
+    pub degraded: bool,
+    /// The missing roles and what the labeller does without each.
+    pub missing_roles: Vec<crate::policy::MissingRole>,
 }
 
 /// Readiness: 200 once every worker has loaded its models, else 503.
@@ -519,6 +533,8 @@ async fn readyz(State(st): State<Arc<AppState>>) -> Response {
         models,
         notes,
         segmenter: st.segmenter.clone(),
+        degraded: !st.missing_roles.is_empty(),
+        missing_roles: st.missing_roles.clone(),
     };
     let code = if ready {
         StatusCode::OK
