@@ -10,7 +10,7 @@
 //!   it declares (default 8000). A Huffman-coded JPEG spends at least one bit per 8×8 block,
 //!   about 2 KB per megapixel, only flat synthetic images come near that, and camera photos
 //!   have sensor noise: the 65 hospital photos re-encoded at JPEG quality 5 (the `image`
-//!   crate's encoder) take at least 29 600 bytes per megapixel (`tests/http_hardening.rs`,
+//!   crate's encoder) take at least 29 600 bytes per megapixel (`cli/tests/http_hardening.rs`,
 //!   `jpeg_floor_leaves_real_photos_alone`).
 //!   Labels are exempt (flat masks compress far better, and a label must have the photo's size,
 //!   which passed the check).
@@ -466,7 +466,7 @@ pub fn label(
 pub fn depth(bytes: &[u8], limits: DecodeLimits, size: (usize, usize)) -> Result<DepthMap, ApiError> {
     let img = decode("depth", bytes, limits, false)?;
     // The rule `freespace label --depth-dir` applies too.
-    let d = crate::policy::sensor_depth(img)
+    let d = freespace_labeller::policy::sensor_depth(img)
         .map_err(|e| ApiError::unprocessable("bad_depth", e.to_string()))?;
     check_size("depth", d.width(), d.height(), size)?;
     Ok(d)

@@ -13,9 +13,8 @@
 //! request finish within `--request-timeout` ([`request_timeout`]); every error is JSON
 //! ([`error::json_errors`]), URIs and headers are bounded ([`request_limits`]).
 //!
-//! [`Labeller`]: crate::label::Labeller
+//! [`Labeller`]: freespace_labeller::label::Labeller
 
-pub mod cli;
 pub mod conn;
 pub mod decode;
 pub mod error;
@@ -200,7 +199,7 @@ pub struct AppState {
     /// Permits for `POST /segment` requests in progress (`--max-uploads`).
     pub uploads: Arc<tokio::sync::Semaphore>,
     /// Roles of the default pipeline that no installed model fills (see [`Ready::degraded`]).
-    pub missing_roles: Vec<crate::policy::MissingRole>,
+    pub missing_roles: Vec<freespace_labeller::policy::MissingRole>,
 }
 
 /// The request id, in the request's extensions.
@@ -236,8 +235,8 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         None => worker::find_segmenter(&config.models_dir),
         Some(name) => {
             let path = config.models_dir.join(name);
-            let ok = crate::models::Manifest::load(&path)
-                .map(|m| m.role == crate::models::Role::Segmenter)
+            let ok = freespace_labeller::models::Manifest::load(&path)
+                .map(|m| m.role == freespace_labeller::models::Role::Segmenter)
                 .unwrap_or(false);
             if !ok {
                 return Err(ServeError::Segmenter {
@@ -252,7 +251,7 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         .as_deref()
         .and_then(Path::file_name)
         .map(|n| n.to_string_lossy().into_owned());
-    let roles = crate::policy::RoleModels::installed(&config.models_dir);
+    let roles = freespace_labeller::policy::RoleModels::installed(&config.models_dir);
     let missing_roles = roles.missing();
     if let Some(w) = roles.warning(&config.models_dir) {
         eprintln!("warning: {w}");
@@ -517,7 +516,7 @@ pub struct Ready {
     /// what is missing and `freespace models install` fills it).
     pub degraded: bool,
     /// The missing roles and what the labeller does without each.
-    pub missing_roles: Vec<crate::policy::MissingRole>,
+    pub missing_roles: Vec<freespace_labeller::policy::MissingRole>,
 }
 
 /// Readiness: 200 once every worker has loaded its models, else 503.
