@@ -21,5 +21,9 @@ pub fn run(config: ServeConfig, http_threads: usize) -> Result<(), ServeError> {
         .thread_name("freespace-http")
         .enable_all()
         .build()?;
-    rt.block_on(serve(config))
+    let grace = config.timeouts.shutdown_grace;
+    let res = rt.block_on(serve(config));
+    // Tasks left behind (none once `serve` returns) must not hold the exit.
+    rt.shutdown_timeout(grace);
+    res
 }
