@@ -2,9 +2,11 @@
 //! segmenter, fed by a bounded queue. A full queue is answered 503 at once.
 //!
 //! Each request's labeller configuration comes from [`Policy::resolve`], as for `freespace
-//! label`, so both give the same mask. A worker loads, at start-up, the models of every mode
-//! (one session per folder, shared between the modes: the default mode's depth and prior, the
-//! paper and Tsutsui modes' features), so any mode is served without loading anything.
+//! label`, so both give the same mask. A worker loads the default mode's models at start-up
+//! (`/readyz` waits for them); a model another mode needs (the paper and Tsutsui modes' token
+//! features) is loaded into the worker on that mode's first request and kept (one session per
+//! folder, shared between modes). A server that only serves the default mode so keeps its memory
+//! (the ViT-S/14 alone is 88 MB per worker), and the first request of another mode pays its load.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
@@ -271,6 +273,8 @@ impl Pool {
 struct Worker {
     labeller: Labeller,
     policy: Policy,
+    /// Model folders that failed to load on a request (not retried; the mode runs without them).
+    failed: Vec<String>,
     /// ONNX Runtime threads per session.
     threads: usize,
     segmenter: Option<SegmenterModel>,
@@ -292,33 +296,22 @@ fn label_request(job: &SegmentJob, threads: usize) -> LabelRequest {
     }
 }
 
-/// Loads, into one labeller, the models of every mode's default configuration (the geometric
-/// mode's first); returns it with the load notes (the geometric mode's, then the other modes'
-/// prefixed by their name).
+/// Loads the default (geometric) mode's models into a labeller; returns it with the load notes.
 fn load_labeller(policy: &Policy, threads: usize) -> (Labeller, Vec<String>) {
     let models_dir = policy.models_dir();
     let mut notes: Vec<String> = Vec::new();
-    let mut configs: Vec<LabellerConfig> = Vec::new();
-    for mode in [Mode::Geometric, Mode::Paper, Mode::Tsutsui] {
-        let req = LabelRequest {
-            mode: Some(mode),
-            threads,
-            concurrent_models: false,
-            ..LabelRequest::default()
-        };
-        match policy.resolve(&req) {
-            Ok(r) => {
-                for n in r.warning.into_iter().chain(r.notes) {
-                    let n = if mode == Mode::Geometric { n } else { format!("mode {mode}: {n}") };
-                    if !notes.contains(&n) {
-                        notes.push(n);
-                    }
-                }
-                configs.push(r.config);
-            }
-            Err(e) => notes.push(format!("mode {mode}: {e}")),
+    // The other modes' models load on their first request (module docs).
+    let req = LabelRequest { mode: Some(Mode::Geometric), threads, concurrent_models: false, ..LabelRequest::default() };
+    let primary = match policy.resolve(&req) {
+        Ok(r) => {
+            notes.extend(r.warning.into_iter().chain(r.notes));
+            Some(r.config)
         }
-    }
+        Err(e) => {
+            notes.push(e.to_string());
+            None
+        }
+    };
     let bare = LabellerConfig {
         depth: None,
         semantic_prior: None,
@@ -327,8 +320,8 @@ fn load_labeller(policy: &Policy, threads: usize) -> (Labeller, Vec<String>) {
         concurrent_models: false,
         ..LabellerConfig::default()
     };
-    let primary = configs.first().cloned().unwrap_or_else(|| bare.clone());
-    let mut labeller = match Labeller::from_models_dir(models_dir, primary) {
+    let primary = primary.unwrap_or_else(|| bare.clone());
+    let labeller = match Labeller::from_models_dir(models_dir, primary) {
         Ok(l) => l,
         Err(e) => {
             notes.push(format!("models could not be loaded ({e}); running without them"));
@@ -339,11 +332,6 @@ fn load_labeller(policy: &Policy, threads: usize) -> (Labeller, Vec<String>) {
             );
         }
     };
-    for c in configs.iter().skip(1) {
-        if let Err(e) = labeller.load_also(models_dir, c) {
-            notes.push(format!("mode {}: a model could not be loaded ({e}); that mode runs without it", c.params.mode));
-        }
-    }
     (labeller, notes)
 }
 
@@ -367,6 +355,7 @@ fn load(config: &PoolConfig) -> (Worker, Vec<String>, Vec<String>) {
         Worker {
             labeller,
             policy,
+            failed: Vec::new(),
             threads: config.threads,
             segmenter,
             limits: config.limits,
@@ -449,7 +438,19 @@ impl Worker {
                     .policy
                     .resolve(&label_request(job, self.threads))
                     .map_err(|e| ApiError::unprocessable("bad_field", e.to_string()))?;
-                // Models that failed to load at start-up are left out (noted), as a degraded run.
+                // A model of this mode not loaded yet is loaded now and kept; one that fails is
+                // left out (noted) and not retried, as a degraded run.
+                let mut wanted = resolved.config.clone();
+                for slot in [&mut wanted.depth, &mut wanted.semantic_prior, &mut wanted.features] {
+                    if slot.as_ref().is_some_and(|n| self.failed.contains(n)) {
+                        *slot = None;
+                    }
+                }
+                if let Err(e) = self.labeller.load_also(self.policy.models_dir(), &wanted) {
+                    tracing::warn!(mode = %wanted.params.mode, "a model could not be loaded: {e}");
+                    let (_, missing) = self.labeller.loaded_part(&wanted);
+                    self.failed.extend(missing.into_iter().map(|(_, n)| n));
+                }
                 let (lc, dropped) = self.labeller.loaded_part(&resolved.config);
                 let out = self
                     .labeller
