@@ -187,6 +187,35 @@ fn exif_orientation_is_applied() {
     );
     assert_eq!(r.status, 422);
     assert_eq!(r.json()["error"], "size_mismatch");
+
+    // `freespace label` reads the same JPEG turned the same way, and labels it identically.
+    let dir = tempfile::tempdir().expect("tmp");
+    let (photos, out) = (dir.path().join("in"), dir.path().join("out"));
+    std::fs::create_dir_all(&photos).expect("mkdir");
+    let rotated = jpeg_with_orientation(&jpg, 6);
+    std::fs::write(photos.join("turned.jpg"), &rotated).expect("write");
+    let models = empty_models();
+    let st = Command::new(env!("CARGO_BIN_EXE_freespace"))
+        .args(["label"])
+        .arg(&photos)
+        .arg("--out")
+        .arg(&out)
+        .arg("--models")
+        .arg(models.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .expect("label");
+    assert!(st.success());
+    let cli = image::open(out.join("turned.png")).expect("mask").to_luma8();
+    assert_eq!((cli.width(), cli.height()), (64, 96));
+    let r = post(s.addr, &[Part::File("image", &rotated)]);
+    let http = decode_mask(r.json()["mask_png"].as_str().expect("mask_png"));
+    for y in 0..96 {
+        for x in 0..64 {
+            assert_eq!(cli.get_pixel(x as u32, y as u32)[0] > 0, http.get(x, y), "pixel {x},{y}");
+        }
+    }
 }
 
 

@@ -234,9 +234,23 @@ fn html_escape(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
-/// Reads an RGB photo.
+/// Reads an RGB photo, turned as its EXIF orientation says (as `POST /segment` does, so both
+/// front ends label the same pixels).
 pub fn read_rgb(path: &Path) -> Result<RgbImage, EvalError> {
-    let img = image::open(path).map_err(|e| EvalError::Decode { path: path.to_path_buf(), detail: e.to_string() })?.to_rgb8();
+    use image::ImageDecoder as _;
+    let err = |e: image::ImageError| EvalError::Decode { path: path.to_path_buf(), detail: e.to_string() };
+    let mut decoder = image::ImageReader::open(path)
+        .map_err(|e| err(e.into()))?
+        .with_guessed_format()
+        .map_err(|e| err(e.into()))?
+        .into_decoder()
+        .map_err(err)?;
+    let orientation = decoder.orientation().ok();
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(err)?;
+    if let Some(o) = orientation {
+        img.apply_orientation(o);
+    }
+    let img = img.to_rgb8();
     let (w, h) = (img.width() as usize, img.height() as usize);
     RgbImage::from_raw(w, h, img.into_raw()).map_err(|e| EvalError::Decode { path: path.to_path_buf(), detail: e.to_string() })
 }
