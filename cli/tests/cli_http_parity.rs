@@ -12,8 +12,8 @@
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Duration;
 
 use base64::Engine as _;
 use freespace_core::image::DepthMap;
@@ -26,49 +26,11 @@ use serde_json::Value;
 /// `(CLI --mode, HTTP mode)`: each front end's documented name of the mode.
 const MODES: [(&str, &str); 3] = [("default", "geometric"), ("paper", "paper"), ("tsutsui", "tsutsui")];
 
-struct Server {
-    child: Child,
-    addr: SocketAddr,
-}
+mod common;
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(models: &Path) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_freespace"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--workers", "1", "--models"])
-        .arg(models)
-        .arg("--web")
-        .arg(models)
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start freespace serve");
-    let mut out = child.stdout.take().expect("stdout");
-    let mut line = Vec::new();
-    let mut b = [0u8; 1];
-    while out.read(&mut b).map(|n| n == 1).unwrap_or(false) && b[0] != b'\n' {
-        line.push(b[0]);
-    }
-    let line = String::from_utf8_lossy(&line).to_string();
-    let Some(addr) = line.rsplit("http://").next().and_then(|a| a.trim().parse().ok()) else {
-        let _ = child.kill();
-        panic!("no listening line from the server: '{line}'");
-    };
-    let s = Server { child, addr };
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(120) {
-        if request(s.addr, "GET /readyz HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n", &[]).0 == 200 {
-            return s;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("server never became ready");
+/// `freespace serve` with one worker on `models`.
+fn serve(models: &Path) -> common::Server {
+    common::start_at(models, &["--workers", "1"], &[])
 }
 
 /// One raw HTTP/1.1 exchange: `(status, body)` (the server answers with `Content-Length`).

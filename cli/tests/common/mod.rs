@@ -4,6 +4,7 @@
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -17,7 +18,8 @@ use serde_json::Value;
 pub struct Server {
     pub child: Child,
     pub addr: SocketAddr,
-    pub _models: tempfile::TempDir,
+    /// The models directory it owns, if the caller handed one over.
+    pub _models: Option<tempfile::TempDir>,
 }
 
 impl Drop for Server {
@@ -33,11 +35,19 @@ pub fn start(models: tempfile::TempDir, extra: &[&str]) -> Server {
 
 /// [`start`] with extra environment variables (`FREESPACE_*` settings).
 pub fn start_env(models: tempfile::TempDir, extra: &[&str], env: &[(&str, &str)]) -> Server {
+    let mut s = start_at(models.path(), extra, env);
+    s._models = Some(models);
+    s
+}
+
+/// Starts `freespace serve` on a free port with the models directory `models` (also served as
+/// the web root) and waits until `/readyz` answers 200.
+pub fn start_at(models: &Path, extra: &[&str], env: &[(&str, &str)]) -> Server {
     let mut child = Command::new(env!("CARGO_BIN_EXE_freespace"))
         .args(["serve", "--addr", "127.0.0.1:0", "--models"])
-        .arg(models.path())
+        .arg(models)
         .args(["--web"])
-        .arg(models.path())
+        .arg(models)
         .args(extra)
         .env("RUST_LOG", "warn")
         .envs(env.iter().copied())
@@ -63,10 +73,10 @@ pub fn start_env(models: tempfile::TempDir, extra: &[&str], env: &[(&str, &str)]
     let s = Server {
         child,
         addr,
-        _models: models,
+        _models: None,
     };
     let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(60) {
+    while t0.elapsed() < Duration::from_secs(120) {
         if get(&s, "/readyz").0 == 200 {
             return s;
         }
