@@ -83,6 +83,14 @@ pub fn first_installed(models_dir: &Path, role: Role, candidates: &[&str]) -> Op
         .map(|c| c.to_string())
 }
 
+/// The first folder (by name) in `models_dir` whose manifest has `role = "segmenter"`: the
+/// default segmenter of `serve` and `freespace ros2`.
+pub fn find_segmenter(models_dir: &Path) -> Option<std::path::PathBuf> {
+    models::discover(models_dir)
+        .into_iter()
+        .find(|d| Manifest::load(d).is_ok_and(|m| m.role == Role::Segmenter))
+}
+
 /// The default folder of each role in a models directory (`None`: nothing installed for it).
 #[derive(Debug, Clone, PartialEq, Eq, Default, serde::Serialize)]
 pub struct RoleModels {
@@ -122,10 +130,7 @@ impl RoleModels {
     pub fn installed_with(models_dir: &Path, int8: bool) -> Self {
         let semantic_prior = first_installed(models_dir, Role::SemanticPrior, &semantic_prior_preference(int8));
         let depth = first_installed(models_dir, Role::Depth, &depth_preference(int8, semantic_prior.is_some()));
-        let segmenter = models::discover(models_dir).into_iter().find_map(|d| {
-            let name = d.file_name()?.to_str()?.to_string();
-            (Manifest::load(&d).ok()?.role == Role::Segmenter).then_some(name)
-        });
+        let segmenter = find_segmenter(models_dir).and_then(|d| Some(d.file_name()?.to_str()?.to_string()));
         Self {
             depth,
             semantic_prior,

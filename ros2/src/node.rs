@@ -10,7 +10,7 @@
 use std::collections::VecDeque;
 use std::net::IpAddr;
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::Arc;
@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context as _, Result};
 use freespace_core::image::{DepthMap, Mask, RgbImage};
 use freespace_labeller::label::Labeller;
-use freespace_labeller::models::{self, Manifest, Role, SegmenterModel};
+use freespace_labeller::models::{self, SegmenterModel};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
 use freespace_labeller::runtime::SessionConfig;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token, Waker};
@@ -134,12 +134,6 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
     })
 }
 
-/// The first `segmenter`-role folder in `models_dir`.
-pub fn find_segmenter(models_dir: &Path) -> Option<PathBuf> {
-    models::discover(models_dir)
-        .into_iter()
-        .find(|d| Manifest::load(d).map(|m| m.role == Role::Segmenter).unwrap_or(false))
-}
 
 /// One frame for a worker.
 struct Frame {
@@ -185,7 +179,7 @@ impl Engine {
                     Some(d) if d.is_dir() => d.clone(),
                     Some(d) if models_dir.join(d).is_dir() => models_dir.join(d),
                     Some(d) => bail!("segmenter folder {} not found (nor in {})", d.display(), models_dir.display()),
-                    None => find_segmenter(&models_dir).ok_or_else(|| {
+                    None => freespace_labeller::policy::find_segmenter(&models_dir).ok_or_else(|| {
                         anyhow!("method model needs a segmenter-role model and {} has none; use method auto, or pass --segmenter DIR", models_dir.display())
                     })?,
                 };

@@ -232,7 +232,7 @@ pub fn state(mut config: ServeConfig) -> Result<Arc<AppState>, ServeError> {
         config.max_uploads = config.workers + config.queue;
     }
     let seg_dir = match &config.segmenter {
-        None => worker::find_segmenter(&config.models_dir),
+        None => freespace_labeller::policy::find_segmenter(&config.models_dir),
         Some(name) => {
             let path = config.models_dir.join(name);
             let ok = freespace_labeller::models::Manifest::load(&path)

@@ -9,7 +9,7 @@
 //! (the ViT-S/14 alone is 88 MB per worker), and the first request of another mode pays its load.
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
@@ -20,7 +20,7 @@ use freespace_core::metrics::confusion;
 use freespace_core::pipeline::Mode;
 use freespace_labeller::label::{ms, LabelError, Labeller, LabellerConfig};
 use freespace_labeller::policy::{LabelRequest, Policy};
-use freespace_labeller::models::{self, Manifest, Role, SegmenterModel};
+use freespace_labeller::models::SegmenterModel;
 use freespace_labeller::runtime::SessionConfig;
 use serde::Serialize;
 use tokio::sync::oneshot;
@@ -196,12 +196,6 @@ pub struct Pool {
     threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
 }
 
-/// The first `segmenter`-role model folder in `models_dir`.
-pub fn find_segmenter(models_dir: &Path) -> Option<PathBuf> {
-    models::discover(models_dir)
-        .into_iter()
-        .find(|d| Manifest::load(d).map(|m| m.role == Role::Segmenter).unwrap_or(false))
-}
 
 impl Pool {
     /// Starts `config.workers` threads; each loads its models, then serves jobs.
