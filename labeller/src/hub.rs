@@ -18,7 +18,7 @@
 //! | `depth_anything_v2_small` | `onnx-community/depth-anything-v2-small` | `onnx/model.onnx` (99 MB) | depth, `kind = "disparity"` |
 //! | `dpt_large` | `Xenova/dpt-large` | `onnx/model.onnx` | depth, `kind = "disparity"` |
 //! | `segformer_b0_ade` | `Xenova/segformer-b0-finetuned-ade-512-512` | `onnx/model.onnx` | semantic prior, walkable ground (floor 3, road 6, sidewalk 11, earth 13, rug 28, path 52, runway 54) |
-//! | `segformer_b0_ade_segmenter` | same file | | segmenter, free class 3 |
+//! | `segformer_b0_ade_segmenter` | same file | | segmenter, free = the same walkable-ground classes |
 //!
 //! Depth Anything V2 and DPT (MiDaS-style) predict relative inverse depth (`predicted_depth`,
 //! `[1,H,W]`, larger = nearer), hence `disparity`. SegFormer takes `pixel_values` normalised
@@ -232,7 +232,7 @@ pub fn catalog() -> Vec<HubModel> {
     let mut prior = base(
         Role::SemanticPrior,
         "segformer_b0_ade",
-        "SegFormer-B0 fine-tuned on ADE20K at 512x512 (150 classes); floor prior = P(floor 3) + P(rug 28)",
+        "SegFormer-B0 fine-tuned on ADE20K at 512x512 (150 classes); floor prior = P(walkable ground: floor 3, road 6, sidewalk 11, earth 13, rug 28, path 52, runway 54)",
         source(seg, file),
         seg_input.clone(),
     );
@@ -240,7 +240,10 @@ pub fn catalog() -> Vec<HubModel> {
         output: "logits".into(),
         // The walkable-ground classes of the DeepLab preset, in HF's 150-class indexing
         // (no "other" class: one less).
-        floor_classes: crate::models::manifest::presets::ADE20K_WALKABLE.iter().map(|c| c - 1).collect(),
+        floor_classes: crate::models::manifest::presets::ADE20K_WALKABLE
+            .iter()
+            .map(|c| c - 1)
+            .collect(),
         activation: Activation::Softmax,
         num_classes: Some(150),
         grid: LogitGrid::HalfPixel,
@@ -248,15 +251,18 @@ pub fn catalog() -> Vec<HubModel> {
     let mut segm = base(
         Role::Segmenter,
         "segformer_b0_ade_segmenter",
-        "SegFormer-B0 ADE20K as a free-space segmenter (free class 3 = floor)",
+        "SegFormer-B0 ADE20K as a free-space segmenter (free = the walkable-ground classes: floor 3, road 6, sidewalk 11, earth 13, rug 28, path 52, runway 54)",
         source(seg, file),
         seg_input,
     );
     segm.segmenter = Some(SegmenterSpec {
-        output: "logits".into(),
-        free_class: 3,
-        stride: 4,
-        activation: Activation::Softmax,
+        // free_class 3 (floor) plus the other walkable-ground classes, as the prior.
+        free_classes: crate::models::manifest::presets::ADE20K_WALKABLE
+            .iter()
+            .map(|c| c - 1)
+            .filter(|&c| c != 3)
+            .collect(),
+        ..SegmenterSpec::new("logits", 3, 4)
     });
     let entry = |name, repo, manifest| HubModel {
         name,

@@ -23,10 +23,10 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
-use freespace_labeller::models::manifest::{is_model_folder, presets, ManifestError};
 use super::quantize::{procedural_scenes, quantize_folder, QuantizeError, QuantizeFolderError};
 use super::rewrite::{fold_space_to_batch_convs, strip_output_resize};
 use crate::{OnnxError, OnnxModel};
+use freespace_labeller::models::manifest::{is_model_folder, presets, ManifestError};
 
 /// Import errors.
 #[derive(Debug, Error)]
@@ -113,9 +113,13 @@ fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportE
     let src = models_dir.join(folder);
     let name = int8_name(folder);
     let dst = models_dir.join(&name);
-    let fresh = as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && is_model_folder(&dst);
+    let fresh =
+        as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && is_model_folder(&dst);
     if fresh {
-        return Ok(vec![format!("  {name}: {} (int8, up to date)", dst.display())]);
+        return Ok(vec![format!(
+            "  {name}: {} (int8, up to date)",
+            dst.display()
+        )]);
     }
     let scenes = procedural_scenes(CALIBRATION_SCENES);
     match quantize_folder(&src, &dst, &name, &scenes, "procedural indoor scenes") {
@@ -217,6 +221,42 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
             from: from.to_path_buf(),
             expected: shared.iter().map(|(f, _, _)| f.to_string()).collect(),
         });
+    }
+    Ok(lines)
+}
+
+/// Writes `<prior>_walkable`, a segmenter manifest over each installed semantic prior's
+/// walkable-ground classes ([`presets::walkable_segmenter`]: same ONNX file, no copy, no
+/// training), so `method=model` and `freespace predict` work on every install with a prior.
+/// An existing folder is rewritten only when its prior's manifest is newer. Returns a line per
+/// folder.
+pub fn derive_walkable_segmenters(models_dir: &Path) -> Result<Vec<String>, ManifestError> {
+    use freespace_labeller::models::{discover, manifest::manifest_path, Manifest, Role};
+    let mut lines = Vec::new();
+    for dir in discover(models_dir) {
+        let Some(folder) = dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+            continue;
+        };
+        let Ok(prior) = Manifest::load(&dir) else {
+            continue;
+        };
+        if prior.role != Role::SemanticPrior {
+            continue;
+        }
+        let Some(seg) = presets::walkable_segmenter(&prior, &folder) else {
+            continue;
+        };
+        let name = seg.name.clone().unwrap_or_default();
+        let out = models_dir.join(&name);
+        let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        if is_model_folder(&out) && mtime(&manifest_path(&out)) >= mtime(&manifest_path(&dir)) {
+            lines.push(format!("  {name}: present"));
+            continue;
+        }
+        seg.save(&out)?;
+        lines.push(format!(
+            "  {name}: segmenter = {folder}'s walkable-ground classes (same model file)"
+        ));
     }
     Ok(lines)
 }

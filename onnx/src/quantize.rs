@@ -21,11 +21,11 @@ use ort::session::Session;
 use ort::value::Tensor;
 use thiserror::Error;
 
+use crate::builder::{attribute, Attr};
+use crate::proto::{NodeProto, TensorProto, TensorTypeProto, TypeProto, TypeValue, ValueInfoProto};
+use crate::{data_type, f32_tensor, summarize, tensor_f32s, OnnxError, OnnxModel};
 use freespace_labeller::models::manifest::InputSpec;
 use freespace_labeller::models::preprocess;
-use crate::builder::{attribute, Attr};
-use crate::proto::{NodeProto, TensorProto, TypeProto, TypeValue, TensorTypeProto, ValueInfoProto};
-use crate::{data_type, f32_tensor, summarize, tensor_f32s, OnnxError, OnnxModel};
 use freespace_labeller::runtime::{self, RuntimeError, SessionConfig};
 
 /// Quantisation errors.
@@ -84,16 +84,25 @@ pub struct QuantizeStats {
 
 /// Operators besides `Conv` that ONNX Runtime runs in int8 when their inputs and outputs are
 /// quantised.
-const INT8_OPS: [&str; 5] = ["Add", "Concat", "AveragePool", "GlobalAveragePool", "LeakyRelu"];
+const INT8_OPS: [&str; 5] = [
+    "Add",
+    "Concat",
+    "AveragePool",
+    "GlobalAveragePool",
+    "LeakyRelu",
+];
 
 /// Ops whose outputs are not float whatever their inputs are.
 fn fixed_output_type(n: &NodeProto) -> Option<i32> {
     match n.op_type.as_str() {
         "Shape" | "Size" | "NonZero" | "ArgMax" | "ArgMin" => Some(data_type::INT64),
-        "Equal" | "Less" | "Greater" | "LessOrEqual" | "GreaterOrEqual" | "Not" | "And" | "Or" | "Xor" | "IsNaN" | "IsInf" => {
-            Some(data_type::BOOL)
-        }
-        "Cast" => n.attribute.iter().find(|a| a.name == "to").map(|a| a.i as i32),
+        "Equal" | "Less" | "Greater" | "LessOrEqual" | "GreaterOrEqual" | "Not" | "And" | "Or"
+        | "Xor" | "IsNaN" | "IsInf" => Some(data_type::BOOL),
+        "Cast" => n
+            .attribute
+            .iter()
+            .find(|a| a.name == "to")
+            .map(|a| a.i as i32),
         "ConstantOfShape" => Some(
             n.attribute
                 .iter()
@@ -101,7 +110,12 @@ fn fixed_output_type(n: &NodeProto) -> Option<i32> {
                 .and_then(|a| a.t.as_ref())
                 .map_or(data_type::FLOAT, |t| t.data_type),
         ),
-        "Constant" => n.attribute.iter().find(|a| a.name == "value").and_then(|a| a.t.as_ref()).map(|t| t.data_type),
+        "Constant" => n
+            .attribute
+            .iter()
+            .find(|a| a.name == "value")
+            .and_then(|a| a.t.as_ref())
+            .map(|t| t.data_type),
         "QuantizeLinear" => Some(data_type::UINT8),
         _ => None,
     }
@@ -120,7 +134,12 @@ fn value_types(m: &OnnxModel) -> HashMap<String, i32> {
     }
     for n in &g.node {
         let ty = fixed_output_type(n)
-            .or_else(|| n.input.iter().find(|s| !s.is_empty()).and_then(|s| t.get(s).copied()))
+            .or_else(|| {
+                n.input
+                    .iter()
+                    .find(|s| !s.is_empty())
+                    .and_then(|s| t.get(s).copied())
+            })
             .unwrap_or(data_type::UNDEFINED);
         for o in &n.output {
             t.insert(o.clone(), ty);
@@ -151,7 +170,12 @@ fn clamp_of(m: &OnnxModel, n: &NodeProto) -> Option<(f32, f32)> {
             let bound = |i: usize, attr: &str, default: f32| -> Option<f32> {
                 match n.input.get(i).filter(|s| !s.is_empty()) {
                     Some(name) => tensor_f32s(m.initializer(name)?)?.first().copied(),
-                    None => Some(n.attribute.iter().find(|a| a.name == attr).map_or(default, |a| a.f)),
+                    None => Some(
+                        n.attribute
+                            .iter()
+                            .find(|a| a.name == attr)
+                            .map_or(default, |a| a.f),
+                    ),
                 }
             };
             let lo = bound(1, "min", f32::NEG_INFINITY)?;
@@ -173,7 +197,8 @@ fn plan(m: &OnnxModel) -> Plan {
             consumers.entry(s.as_str()).or_default().push(i);
         }
     }
-    let is_float_act = |v: &str| !v.is_empty() && !inits.contains(v) && types.get(v) == Some(&data_type::FLOAT);
+    let is_float_act =
+        |v: &str| !v.is_empty() && !inits.contains(v) && types.get(v) == Some(&data_type::FLOAT);
     let mut p = Plan::default();
     let mut folded_away: HashSet<usize> = HashSet::new();
     let mut out_name: HashMap<usize, String> = HashMap::new();
@@ -181,16 +206,25 @@ fn plan(m: &OnnxModel) -> Plan {
         if n.op_type != "Conv" || !n.domain.is_empty() {
             continue;
         }
-        let (Some(x), Some(w), Some(y)) = (n.input.first(), n.input.get(1), n.output.first()) else {
+        let (Some(x), Some(w), Some(y)) = (n.input.first(), n.input.get(1), n.output.first())
+        else {
             continue;
         };
-        let w_ok = m.initializer(w).is_some_and(|t| t.data_type == data_type::FLOAT && t.dims.len() == 4);
-        let b_ok = n.input.get(2).filter(|s| !s.is_empty()).is_none_or(|b| m.initializer(b).is_some_and(|t| t.data_type == data_type::FLOAT));
+        let w_ok = m
+            .initializer(w)
+            .is_some_and(|t| t.data_type == data_type::FLOAT && t.dims.len() == 4);
+        let b_ok = n.input.get(2).filter(|s| !s.is_empty()).is_none_or(|b| {
+            m.initializer(b)
+                .is_some_and(|t| t.data_type == data_type::FLOAT)
+        });
         if !w_ok || !b_ok || !is_float_act(x) {
             continue;
         }
         p.convs.push(i);
-        if let (Some([a]), false) = (consumers.get(y.as_str()).map(Vec::as_slice), outputs.contains(y.as_str())) {
+        if let (Some([a]), false) = (
+            consumers.get(y.as_str()).map(Vec::as_slice),
+            outputs.contains(y.as_str()),
+        ) {
             if clamp_of(m, &g.node[*a]).is_some() {
                 if let Some(ao) = g.node[*a].output.first() {
                     p.folds.push((i, *a));
@@ -215,7 +249,10 @@ fn plan(m: &OnnxModel) -> Plan {
                 "Concat" => !ins.is_empty(),
                 _ => ins.len() == 1,
             };
-            if !arity_ok || !ins.iter().all(|s| is_float_act(s)) || !n.output.first().is_some_and(|o| is_float_act(o)) {
+            if !arity_ok
+                || !ins.iter().all(|s| is_float_act(s))
+                || !n.output.first().is_some_and(|o| is_float_act(o))
+            {
                 continue;
             }
             p.others += 1;
@@ -230,7 +267,12 @@ fn plan(m: &OnnxModel) -> Plan {
         }
     }
     // Graph order: inputs first, then node outputs as produced.
-    let mut order: Vec<String> = g.input.iter().map(|v| v.name.clone()).filter(|v| wanted.contains(v)).collect();
+    let mut order: Vec<String> = g
+        .input
+        .iter()
+        .map(|v| v.name.clone())
+        .filter(|v| wanted.contains(v))
+        .collect();
     for n in &g.node {
         order.extend(n.output.iter().filter(|o| wanted.contains(*o)).cloned());
     }
@@ -243,7 +285,10 @@ fn float_output(name: &str) -> ValueInfoProto {
     ValueInfoProto {
         name: name.to_string(),
         r#type: Some(TypeProto {
-            value: Some(TypeValue::TensorType(TensorTypeProto { elem_type: data_type::FLOAT, shape: None })),
+            value: Some(TypeValue::TensorType(TensorTypeProto {
+                elem_type: data_type::FLOAT,
+                shape: None,
+            })),
             denotation: String::new(),
         }),
         ..Default::default()
@@ -273,21 +318,35 @@ fn calibrate(
         }
         g.value_info.clear();
     }
-    let mut session: Session = runtime::session_from_bytes(&cal.to_bytes(), &SessionConfig { intra_threads: 0, optimize: false, spinning: true })?;
+    let mut session: Session = runtime::session_from_bytes(
+        &cal.to_bytes(),
+        &SessionConfig {
+            intra_threads: 0,
+            optimize: false,
+            spinning: true,
+        },
+    )?;
     let mut ranges: HashMap<String, (f32, f32)> = HashMap::new();
     let mut count = 0;
     let min_max = |values: &[f32]| {
         values
             .iter()
             .filter(|x| x.is_finite())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)))
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &x| {
+                (lo.min(x), hi.max(x))
+            })
     };
     let widen = |ranges: &mut HashMap<String, (f32, f32)>, t: &str, (lo, hi): (f32, f32)| {
-        let e = ranges.entry(t.to_string()).or_insert((f32::INFINITY, f32::NEG_INFINITY));
+        let e = ranges
+            .entry(t.to_string())
+            .or_insert((f32::INFINITY, f32::NEG_INFINITY));
         *e = (e.0.min(lo), e.1.max(hi));
     };
     for (index, (shape, data)) in inputs.enumerate() {
-        let err = |e: ort::Error| QuantizeError::Run { index, message: e.to_string() };
+        let err = |e: ort::Error| QuantizeError::Run {
+            index,
+            message: e.to_string(),
+        };
         if tensors.iter().any(|t| t == input) {
             widen(&mut ranges, input, min_max(&data));
         }
@@ -295,7 +354,9 @@ fn calibrate(
         let outs = session.run(ort::inputs![input => tensor]).map_err(err)?;
         for t in tensors.iter().filter(|t| *t != input) {
             let Some(v) = outs.get(t) else { continue };
-            let Ok((_, values)) = v.try_extract_tensor::<f32>() else { continue };
+            let Ok((_, values)) = v.try_extract_tensor::<f32>() else {
+                continue;
+            };
             widen(&mut ranges, t, min_max(values));
         }
         count += 1;
@@ -309,7 +370,11 @@ fn calibrate(
 /// uint8 scale and zero point for the range `[lo, hi]` (widened to include 0).
 pub fn activation_params(lo: f32, hi: f32) -> (f32, u8) {
     let (lo, hi) = (lo.min(0.0), hi.max(0.0));
-    let scale = if hi - lo > f32::MIN_POSITIVE * 255.0 && (hi - lo).is_finite() { (hi - lo) / 255.0 } else { 1.0 };
+    let scale = if hi - lo > f32::MIN_POSITIVE * 255.0 && (hi - lo).is_finite() {
+        (hi - lo) / 255.0
+    } else {
+        1.0
+    };
     let zp = (-lo / scale).round().clamp(0.0, 255.0) as u8;
     (scale, zp)
 }
@@ -322,15 +387,28 @@ pub fn quantize_weights(w: &[f32], out_channels: usize) -> (Vec<i8>, Vec<f32>) {
     for c in 0..out_channels {
         let ch = &w[c * per..(c + 1) * per];
         let m = ch.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let s = if m > 0.0 && m.is_finite() { m / 127.0 } else { 1.0 };
+        let s = if m > 0.0 && m.is_finite() {
+            m / 127.0
+        } else {
+            1.0
+        };
         scales.push(s);
-        q.extend(ch.iter().map(|v| (v / s).round().clamp(-127.0, 127.0) as i8));
+        q.extend(
+            ch.iter()
+                .map(|v| (v / s).round().clamp(-127.0, 127.0) as i8),
+        );
     }
     (q, scales)
 }
 
 fn int_tensor(name: &str, dims: &[i64], data_type: i32, raw: Vec<u8>) -> TensorProto {
-    TensorProto { name: name.to_string(), dims: dims.to_vec(), data_type, raw_data: raw, ..Default::default() }
+    TensorProto {
+        name: name.to_string(),
+        dims: dims.to_vec(),
+        data_type,
+        raw_data: raw,
+        ..Default::default()
+    }
 }
 
 fn qdq_node(op: &str, inputs: [&str; 3], output: &str, axis: Option<i64>) -> NodeProto {
@@ -339,7 +417,9 @@ fn qdq_node(op: &str, inputs: [&str; 3], output: &str, axis: Option<i64>) -> Nod
         name: format!("qdq/{op}/{output}"),
         input: inputs.iter().map(|s| s.to_string()).collect(),
         output: vec![output.to_string()],
-        attribute: axis.map(|a| vec![attribute("axis", Attr::Int(a))]).unwrap_or_default(),
+        attribute: axis
+            .map(|a| vec![attribute("axis", Attr::Int(a))])
+            .unwrap_or_default(),
         ..Default::default()
     }
 }
@@ -374,7 +454,11 @@ pub fn quantize(
     let params: HashMap<&str, (f32, u8)> = p
         .tensors
         .iter()
-        .filter_map(|t| ranges.get(t).map(|&(lo, hi)| (t.as_str(), activation_params(lo, hi))))
+        .filter_map(|t| {
+            ranges
+                .get(t)
+                .map(|&(lo, hi)| (t.as_str(), activation_params(lo, hi)))
+        })
         .collect();
     let mut new_inits: Vec<TensorProto> = Vec::new();
     let mut head: Vec<NodeProto> = Vec::new();
@@ -384,7 +468,12 @@ pub fn quantize(
     let mut drop: HashSet<usize> = HashSet::new();
     for &(c, a) in &p.folds {
         // Only where the clamping range exists: otherwise the activation stays.
-        if let Some(o) = g.node[a].output.first().filter(|o| params.contains_key(o.as_str())).cloned() {
+        if let Some(o) = g.node[a]
+            .output
+            .first()
+            .filter(|o| params.contains_key(o.as_str()))
+            .cloned()
+        {
             g.node[c].output = vec![o];
             drop.insert(a);
         }
@@ -392,9 +481,16 @@ pub fn quantize(
     // 2. int8 weights, int32 biases.
     for &c in &p.convs {
         let n = &g.node[c];
-        let (Some(x), Some(wname), Some(y)) = (n.input.first(), n.input.get(1), n.output.first()) else { continue };
-        let Some(&(sx, _)) = params.get(x.as_str()) else { continue };
-        let Some(wt) = g.initializer.iter().find(|t| &t.name == wname) else { continue };
+        let (Some(x), Some(wname), Some(y)) = (n.input.first(), n.input.get(1), n.output.first())
+        else {
+            continue;
+        };
+        let Some(&(sx, _)) = params.get(x.as_str()) else {
+            continue;
+        };
+        let Some(wt) = g.initializer.iter().find(|t| &t.name == wname) else {
+            continue;
+        };
         let Some(w) = tensor_f32s(wt) else { continue };
         let dims = wt.dims.clone();
         let oc = dims.first().copied().unwrap_or(0).max(0) as usize;
@@ -403,33 +499,68 @@ pub fn quantize(
         }
         let (q, sw) = quantize_weights(&w, oc);
         let base = format!("{y}__w");
-        new_inits.push(int_tensor(&format!("{base}_q"), &dims, data_type::INT8, q.iter().map(|&v| v as u8).collect()));
+        new_inits.push(int_tensor(
+            &format!("{base}_q"),
+            &dims,
+            data_type::INT8,
+            q.iter().map(|&v| v as u8).collect(),
+        ));
         new_inits.push(f32_tensor(&format!("{base}_scale"), &[oc as i64], &sw));
-        new_inits.push(int_tensor(&format!("{base}_zp"), &[oc as i64], data_type::INT8, vec![0; oc]));
+        new_inits.push(int_tensor(
+            &format!("{base}_zp"),
+            &[oc as i64],
+            data_type::INT8,
+            vec![0; oc],
+        ));
         head.push(qdq_node(
             "DequantizeLinear",
-            [&format!("{base}_q"), &format!("{base}_scale"), &format!("{base}_zp")],
+            [
+                &format!("{base}_q"),
+                &format!("{base}_scale"),
+                &format!("{base}_zp"),
+            ],
             &base,
             Some(0),
         ));
         let mut inputs_new = n.input.clone();
         inputs_new[1] = base.clone();
         if let Some(bname) = n.input.get(2).filter(|s| !s.is_empty()) {
-            let bias = g.initializer.iter().find(|t| &t.name == bname).and_then(tensor_f32s);
+            let bias = g
+                .initializer
+                .iter()
+                .find(|t| &t.name == bname)
+                .and_then(tensor_f32s);
             if let Some(b) = bias.filter(|b| b.len() == oc) {
                 let sb: Vec<f32> = sw.iter().map(|s| s * sx).collect();
                 let qb: Vec<u8> = b
                     .iter()
                     .zip(&sb)
-                    .flat_map(|(v, s)| ((v / s).round().clamp(i32::MIN as f32, i32::MAX as f32) as i32).to_le_bytes())
+                    .flat_map(|(v, s)| {
+                        ((v / s).round().clamp(i32::MIN as f32, i32::MAX as f32) as i32)
+                            .to_le_bytes()
+                    })
                     .collect();
                 let bb = format!("{y}__b");
-                new_inits.push(int_tensor(&format!("{bb}_q"), &[oc as i64], data_type::INT32, qb));
+                new_inits.push(int_tensor(
+                    &format!("{bb}_q"),
+                    &[oc as i64],
+                    data_type::INT32,
+                    qb,
+                ));
                 new_inits.push(f32_tensor(&format!("{bb}_scale"), &[oc as i64], &sb));
-                new_inits.push(int_tensor(&format!("{bb}_zp"), &[oc as i64], data_type::INT32, vec![0; 4 * oc]));
+                new_inits.push(int_tensor(
+                    &format!("{bb}_zp"),
+                    &[oc as i64],
+                    data_type::INT32,
+                    vec![0; 4 * oc],
+                ));
                 head.push(qdq_node(
                     "DequantizeLinear",
-                    [&format!("{bb}_q"), &format!("{bb}_scale"), &format!("{bb}_zp")],
+                    [
+                        &format!("{bb}_q"),
+                        &format!("{bb}_scale"),
+                        &format!("{bb}_zp"),
+                    ],
                     &bb,
                     Some(0),
                 ));
@@ -446,7 +577,9 @@ pub fn quantize(
     let mut input_rename: HashMap<String, String> = HashMap::new();
     let mut activations = 0;
     for t in &p.tensors {
-        let Some(&(scale, zp)) = params.get(t.as_str()) else { continue };
+        let Some(&(scale, zp)) = params.get(t.as_str()) else {
+            continue;
+        };
         let (s, z, q) = (format!("{t}__scale"), format!("{t}__zp"), format!("{t}__q"));
         new_inits.push(f32_tensor(&s, &[], &[scale]));
         new_inits.push(int_tensor(&z, &[], data_type::UINT8, vec![zp]));
@@ -460,7 +593,10 @@ pub fn quantize(
             let f = format!("{t}__f");
             after.insert(
                 t.clone(),
-                [qdq_node("QuantizeLinear", [&f, &s, &z], &q, None), qdq_node("DequantizeLinear", [&q, &s, &z], t, None)],
+                [
+                    qdq_node("QuantizeLinear", [&f, &s, &z], &q, None),
+                    qdq_node("DequantizeLinear", [&q, &s, &z], t, None),
+                ],
             );
         }
     }
@@ -510,14 +646,20 @@ pub fn quantize_file(
     if images.is_empty() {
         return Err(QuantizeError::NoCalibration);
     }
-    let bytes = std::fs::read(src).map_err(|source| QuantizeError::Io { path: src.to_path_buf(), source })?;
+    let bytes = std::fs::read(src).map_err(|source| QuantizeError::Io {
+        path: src.to_path_buf(),
+        source,
+    })?;
     runtime::write_basic_optimized(&bytes, scratch)?;
     let loaded = OnnxModel::load(scratch);
     let _ = std::fs::remove_file(scratch);
     let mut m = loaded?;
     let mut it = images.iter().map(|im| {
         let plan = preprocess::plan(spec, im.width(), im.height(), None);
-        ([1usize, 3, plan.tensor_h, plan.tensor_w], preprocess::to_tensor(im, spec, &plan))
+        (
+            [1usize, 3, plan.tensor_h, plan.tensor_w],
+            preprocess::to_tensor(im, spec, &plan),
+        )
     });
     let stats = quantize(&mut m, &spec.name, &mut it)?;
     Ok((m, stats))
@@ -531,12 +673,87 @@ pub fn procedural_scenes(n: usize) -> Vec<RgbImage> {
         .map(|i| {
             let params = SceneParams {
                 seed: i as u64,
-                kind: if i % 2 == 0 { SceneKind::Corridor } else { SceneKind::Room },
+                kind: if i % 2 == 0 {
+                    SceneKind::Corridor
+                } else {
+                    SceneKind::Room
+                },
                 ..SceneParams::default()
             };
             render(&params).rgb
         })
         .collect()
+}
+
+/// Where calibration images come from (`freespace models quantize --calibration`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Calibration {
+    /// Photo files or folders; empty = procedural scenes.
+    pub inputs: Vec<std::path::PathBuf>,
+    /// Only photos with these file stems (e.g. a `train.txt` split), when given.
+    pub stems: Option<Vec<String>>,
+    /// At most this many images: the first ones sorted by path (the CLI's default is 16).
+    pub max_images: usize,
+}
+
+/// Calibration images failed to load.
+#[derive(Debug, Error)]
+pub enum CalibrationError {
+    /// A folder could not be listed.
+    #[error("calibration photos {path}: {source}")]
+    List {
+        /// The file or folder.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// A photo could not be read.
+    #[error(transparent)]
+    Read(#[from] freespace_labeller::eval::EvalError),
+    /// Nothing was left to calibrate on.
+    #[error("no calibration images found in {0} (give photos with --calibration, check --list, or leave --calibration out for procedural scenes)")]
+    Empty(String),
+}
+
+impl Calibration {
+    /// The images and a description for the manifest ("procedural indoor scenes", "photos
+    /// from DIR").
+    pub fn load(&self) -> Result<(Vec<RgbImage>, String), CalibrationError> {
+        let n = self.max_images;
+        if self.inputs.is_empty() {
+            return Ok((procedural_scenes(n), "procedural indoor scenes".to_string()));
+        }
+        let from = self
+            .inputs
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ");
+        let mut files =
+            freespace_labeller::batch::collect_images(&self.inputs).map_err(|source| {
+                CalibrationError::List {
+                    path: self.inputs.first().cloned().unwrap_or_default(),
+                    source,
+                }
+            })?;
+        if let Some(stems) = &self.stems {
+            files.retain(|f| {
+                f.file_stem()
+                    .and_then(|s| s.to_str())
+                    .is_some_and(|s| stems.iter().any(|t| t == s))
+            });
+        }
+        files.sort();
+        files.truncate(n);
+        if files.is_empty() {
+            return Err(CalibrationError::Empty(from));
+        }
+        let images = files
+            .iter()
+            .map(|f| freespace_labeller::eval::read_rgb(f))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok((images, format!("photos from {from}")))
+    }
 }
 
 /// Quantises the model in folder `src_dir` into `dst_dir` (`model.onnx` + a manifest naming
@@ -552,7 +769,10 @@ pub fn quantize_folder(
     use freespace_labeller::models::manifest::Manifest;
     let mut manifest = Manifest::load(src_dir)?;
     let src = manifest.model_file(src_dir);
-    std::fs::create_dir_all(dst_dir).map_err(|source| QuantizeError::Io { path: dst_dir.to_path_buf(), source })?;
+    std::fs::create_dir_all(dst_dir).map_err(|source| QuantizeError::Io {
+        path: dst_dir.to_path_buf(),
+        source,
+    })?;
     let scratch = dst_dir.join(".basic-optimized.onnx");
     let dst = dst_dir.join("model.onnx");
     let (m, stats) = quantize_file(&src, &scratch, &manifest.input, images)?;
@@ -560,7 +780,12 @@ pub fn quantize_folder(
     m.save(&dst).map_err(QuantizeError::from)?;
     manifest.file = "model.onnx".into();
     manifest.name = Some(name.to_string());
-    let base = manifest.description.split(" [int8:").next().unwrap_or_default().to_string();
+    let base = manifest
+        .description
+        .split(" [int8:")
+        .next()
+        .unwrap_or_default()
+        .to_string();
     manifest.description = format!(
         "{base} [int8: QDQ, per-channel int8 weights of {} Conv, uint8 activations (min/max over {} {calibration}); `freespace models quantize`]",
         stats.convs, stats.images

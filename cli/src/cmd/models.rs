@@ -6,11 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Subcommand;
-use freespace_labeller::batch::collect_images;
-use freespace_labeller::eval::{read_rgb, read_stem_list};
+use freespace_labeller::eval::read_stem_list;
 use freespace_labeller::hub;
-use freespace_labeller::models::check::{check_models, CheckOptions};
 use freespace_labeller::models;
+use freespace_labeller::models::check::{check_models, CheckOptions};
 use freespace_onnx::import::import_shared;
 use freespace_onnx::install::{install as install_models, install_vit, HubOptions, InstallOptions};
 use freespace_onnx::{efficientnet, quantize, vit};
@@ -120,20 +119,70 @@ pub enum ModelsCommand {
 pub fn run(command: ModelsCommand) -> Result<()> {
     match command {
         ModelsCommand::Install(a) => install(a),
-        ModelsCommand::PrepareVit { input, out, tokens, no_verify } => prepare_vit(&input, &out, &tokens, !no_verify),
-        ModelsCommand::BuildEfficientnet { input, out, no_verify } => {
+        ModelsCommand::PrepareVit {
+            input,
+            out,
+            tokens,
+            no_verify,
+        } => prepare_vit(&input, &out, &tokens, !no_verify),
+        ModelsCommand::BuildEfficientnet {
+            input,
+            out,
+            no_verify,
+        } => {
             let built = efficientnet::write_model_folder(&input, &out, !no_verify)
                 .context("building the EfficientNet-Lite0 features model")?;
             println!("{}", built.summary());
             Ok(())
         }
-        ModelsCommand::Check { models, threads, size, runs, long_side } => check(&models.dir(), threads, &size, runs, long_side),
-        ModelsCommand::Import { from, models } => import(&from, &models.dir()),
-        ModelsCommand::Quantize { name, out, calibration, list, max_images, models } => {
-            quantize_model(&models.dir(), &name, out.as_deref(), &calibration, list.as_deref(), max_images)
+        ModelsCommand::Check {
+            models,
+            threads,
+            size,
+            runs,
+            long_side,
+        } => check(&models.dir(), threads, &size, runs, long_side),
+        ModelsCommand::Import { from, models } => {
+            import(&from, &models.dir())?;
+            derive_segmenters(&models.dir())
         }
-        ModelsCommand::Download { name, models, endpoint } => download(&name, &models.dir(), &endpoint),
+        ModelsCommand::Quantize {
+            name,
+            out,
+            calibration,
+            list,
+            max_images,
+            models,
+        } => {
+            quantize_model(
+                &models.dir(),
+                &name,
+                out.as_deref(),
+                &calibration,
+                list.as_deref(),
+                max_images,
+            )?;
+            derive_segmenters(&models.dir())
+        }
+        ModelsCommand::Download {
+            name,
+            models,
+            endpoint,
+        } => {
+            download(&name, &models.dir(), &endpoint)?;
+            derive_segmenters(&models.dir())
+        }
     }
+}
+
+/// Keeps a walkable-ground segmenter beside every semantic prior (as `install` does).
+fn derive_segmenters(models_dir: &Path) -> Result<()> {
+    for line in freespace_onnx::import::derive_walkable_segmenters(models_dir)? {
+        if !line.ends_with(": present") {
+            println!("{line}");
+        }
+    }
+    Ok(())
 }
 
 /// `freespace models install`.
@@ -167,11 +216,14 @@ pub struct InstallArgs {
 
 fn install(a: InstallArgs) -> Result<()> {
     let models_dir = a.models.dir();
-    std::fs::create_dir_all(&models_dir).with_context(|| format!("cannot create {}", models_dir.display()))?;
+    std::fs::create_dir_all(&models_dir)
+        .with_context(|| format!("cannot create {}", models_dir.display()))?;
     let from = match (a.from, a.no_from) {
         (Some(f), _) => Some(f),
         (None, true) => None,
-        (None, false) => models::repo_root().map(|r| r.join("../shared/models")).filter(|p| p.is_dir()),
+        (None, false) => models::repo_root()
+            .map(|r| r.join("../shared/models"))
+            .filter(|p| p.is_dir()),
     };
     let offline = a.offline || std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| v == "1");
     let hub_timeout = std::time::Duration::try_from_secs_f64(a.hub_timeout)
@@ -179,7 +231,10 @@ fn install(a: InstallArgs) -> Result<()> {
     let opts = InstallOptions {
         models_dir: models_dir.clone(),
         from,
-        hub: (!offline).then(|| HubOptions { endpoint: a.endpoint, timeout: hub_timeout }),
+        hub: (!offline).then(|| HubOptions {
+            endpoint: a.endpoint,
+            timeout: hub_timeout,
+        }),
         vit_onnx: a.vit_onnx,
         efficientnet_pth: a.efficientnet_pth,
     };
@@ -231,11 +286,23 @@ fn download(name: &str, models_dir: &Path, endpoint: &str) -> Result<()> {
             model.name,
             f.bytes,
             f.sha256,
-            if f.verified { " (verified)" } else { " (no known hash to check)" },
-            if f.attempts > 1 { format!(", resumed {} times", f.attempts - 1) } else { String::new() },
+            if f.verified {
+                " (verified)"
+            } else {
+                " (no known hash to check)"
+            },
+            if f.attempts > 1 {
+                format!(", resumed {} times", f.attempts - 1)
+            } else {
+                String::new()
+            },
             dir.display()
         ),
-        None => println!("{}: model.onnx already present, manifest written -> {}", model.name, dir.display()),
+        None => println!(
+            "{}: model.onnx already present, manifest written -> {}",
+            model.name,
+            dir.display()
+        ),
     }
     Ok(())
 }
@@ -266,32 +333,24 @@ fn quantize_model(
 ) -> Result<()> {
     let src = models_dir.join(name);
     if !src.is_dir() {
-        bail!("no model folder {}; `freespace models import` or `download` first", src.display());
+        bail!(
+            "no model folder {}; `freespace models import` or `download` first",
+            src.display()
+        );
     }
-    let out = out.map(str::to_string).unwrap_or_else(|| match name.strip_suffix("_fp32") {
-        Some(base) => format!("{base}_int8"),
-        None => format!("{name}_int8"),
-    });
-    let (images, what) = if calibration.is_empty() {
-        (quantize::procedural_scenes(max_images), "procedural indoor scenes".to_string())
-    } else {
-        let mut files = collect_images(calibration)?;
-        if let Some(list) = list {
-            let stems = read_stem_list(list)?;
-            files.retain(|f| f.file_stem().and_then(|s| s.to_str()).is_some_and(|s| stems.iter().any(|t| t == s)));
-        }
-        files.sort();
-        files.truncate(max_images);
-        let mut images = Vec::with_capacity(files.len());
-        for f in &files {
-            images.push(read_rgb(f)?);
-        }
-        let from = calibration.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ");
-        (images, format!("photos from {from}"))
+    let out = out
+        .map(str::to_string)
+        .unwrap_or_else(|| match name.strip_suffix("_fp32") {
+            Some(base) => format!("{base}_int8"),
+            None => format!("{name}_int8"),
+        });
+    let stems = list.map(read_stem_list).transpose()?;
+    let cal = quantize::Calibration {
+        inputs: calibration.to_vec(),
+        stems,
+        max_images,
     };
-    if images.is_empty() {
-        bail!("no calibration images found (give --calibration photos, or leave it out for procedural scenes)");
-    }
+    let (images, what) = cal.load()?;
     let t = std::time::Instant::now();
     let stats = quantize::quantize_folder(&src, &models_dir.join(&out), &out, &images, &what)?;
     println!(
@@ -317,13 +376,24 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
-fn check(models_dir: &Path, threads: usize, size: &str, runs: usize, long_side: Option<u32>) -> Result<()> {
+fn check(
+    models_dir: &Path,
+    threads: usize,
+    size: &str,
+    runs: usize,
+    long_side: Option<u32>,
+) -> Result<()> {
     let (width, height) = parse_size(size)?;
-    let opts = CheckOptions { threads, width, height, runs, long_side };
+    let opts = CheckOptions {
+        threads,
+        width,
+        height,
+        runs,
+        long_side,
+    };
     let failed = check_models(models_dir, &opts, &mut |line| println!("{line}"))?;
     if failed > 0 {
         bail!("{failed} model(s) failed");
     }
     Ok(())
 }
-

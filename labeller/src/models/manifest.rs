@@ -30,9 +30,11 @@
 //! - `[features]`: `outputs` (one or more names), `kind` (`vit_tokens` | `cnn_map`); for ViT
 //!   tokens `patch` (pixels per token) and `has_cls` (drop the first token), and optionally
 //!   `register_tokens` (extra leading tokens to drop, default 0).
-//! - `[segmenter]`: `output`, `free_class` (index of the free-space class), `stride` (input
-//!   pixels per logit cell, informational: the loader reads the real size from the tensor),
-//!   `activation` (`softmax` | `sigmoid`); its logit cells have half-pixel centres (below).
+//! - `[segmenter]`: `output`, `free_class` (index of the free-space class), optional
+//!   `free_classes` (further classes that also count as free: their probabilities are summed
+//!   with `free_class`'s, e.g. ADE20K's walkable-ground classes), `stride` (input pixels per
+//!   logit cell, informational: the loader reads the real size from the tensor), `activation`
+//!   (`softmax` | `sigmoid`), optional `grid` (below; default `half_pixel`).
 //! - `[semantic_prior]`: `output`, `floor_classes` (class indices summed into the prior),
 //!   `activation`, optional `num_classes` (checked against the tensor when given), optional
 //!   `grid`.
@@ -303,6 +305,37 @@ pub struct SegmenterSpec {
     /// Logits → probabilities.
     #[serde(default)]
     pub activation: Activation,
+    /// Further free classes, summed with `free_class` (empty for a two-class model).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub free_classes: Vec<usize>,
+    /// Logit cell placement (default `half_pixel`).
+    #[serde(default, skip_serializing_if = "LogitGrid::is_default")]
+    pub grid: LogitGrid,
+}
+
+impl SegmenterSpec {
+    /// A model whose class `free_class` of `output` is free space, soft-max, half-pixel cells.
+    pub fn new(output: &str, free_class: usize, stride: u32) -> Self {
+        Self {
+            output: output.into(),
+            free_class,
+            stride,
+            activation: Activation::Softmax,
+            free_classes: Vec::new(),
+            grid: LogitGrid::HalfPixel,
+        }
+    }
+
+    /// Every free class: `free_class` then `free_classes`, without repeats.
+    pub fn free_set(&self) -> Vec<usize> {
+        let mut out = vec![self.free_class];
+        for &c in &self.free_classes {
+            if !out.contains(&c) {
+                out.push(c);
+            }
+        }
+        out
+    }
 }
 
 fn one() -> u32 {
@@ -690,6 +723,47 @@ pub mod presets {
                 grid: LogitGrid::AlignCorners,
             }),
         }
+    }
+
+    /// Suffix of the segmenter folders derived from semantic priors ([`walkable_segmenter`]).
+    pub const WALKABLE_SUFFIX: &str = "_walkable";
+
+    /// A semantic prior's floor-like classes as a free-space segmenter, with no training: the
+    /// same ONNX file (`../<prior_folder>/<file>`), input and logit grid; free = the prior's
+    /// `floor_classes` (for DeepLab, [`ADE20K_WALKABLE`]). `models install` writes one as
+    /// `<prior_folder>_walkable` so `method=model` works on every install with a prior.
+    /// `None` when `prior` has no `[semantic_prior]` section.
+    pub fn walkable_segmenter(prior: &Manifest, prior_folder: &str) -> Option<Manifest> {
+        let sp = prior.semantic_prior.as_ref()?;
+        let (&first, rest) = sp.floor_classes.split_first()?;
+        let file = if prior.file.is_absolute() {
+            prior.file.clone()
+        } else {
+            Path::new("..").join(prior_folder).join(&prior.file)
+        };
+        let name = format!("{prior_folder}{WALKABLE_SUFFIX}");
+        Some(Manifest {
+            role: Role::Segmenter,
+            file,
+            name: Some(name),
+            description: format!(
+                "{}'s walkable-ground classes {:?} as a free-space segmenter (no training; replace it with `freespace train`)",
+                prior_folder, sp.floor_classes
+            ),
+            source: format!("derived from ../{prior_folder} by `freespace models install`"),
+            input: prior.input.clone(),
+            depth: None,
+            features: None,
+            segmenter: Some(SegmenterSpec {
+                output: sp.output.clone(),
+                free_class: first,
+                stride: 1,
+                activation: sp.activation,
+                free_classes: rest.to_vec(),
+                grid: sp.grid,
+            }),
+            semantic_prior: None,
+        })
     }
 
     /// The same DeepLab file read for its decoder features (`[1,256,129,129]`, stride 4).

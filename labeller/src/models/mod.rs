@@ -740,7 +740,10 @@ fn exp_nonpositive(x: f32) -> f32 {
     let n = (x * std::f32::consts::LOG2_E + SHIFT) - SHIFT;
     // ln 2 split in two (Cody–Waite) so `r` keeps its low bits for large `n`.
     let r = (x - n * 0.693_359_4) + n * 2.121_944_4e-4;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     f32::from_bits(((n as i32 + 127) as u32) << 23) * p
 }
 
@@ -770,7 +773,11 @@ fn class_set_planes(
         }
     }
     let has_out = set.iter().any(|&s| !s);
-    let max_all: Vec<f32> = max_in.iter().zip(&max_out).map(|(a, b)| a.max(*b)).collect();
+    let max_all: Vec<f32> = max_in
+        .iter()
+        .zip(&max_out)
+        .map(|(a, b)| a.max(*b))
+        .collect();
     let mut num = vec![0.0f32; n];
     let mut den = vec![0.0f32; n];
     for j in 0..k {
@@ -936,13 +943,13 @@ impl SegmenterModel {
     }
     /// Free-space probability and arg-max mask at the image size.
     pub fn predict(&mut self, image: &RgbImage) -> Result<Segmentation, ModelError> {
-        let classes = [self.spec.free_class];
+        let classes = self.spec.free_set();
         segment(
             &mut self.handle,
             image,
             &classes,
             self.spec.activation,
-            LogitGrid::HalfPixel,
+            self.spec.grid,
         )
     }
 }

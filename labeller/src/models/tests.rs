@@ -1,7 +1,7 @@
 use super::manifest::{presets, DepthSpec, FeaturesSpec, SegmenterSpec, SemanticPriorSpec};
 use super::*;
-use freespace_onnx::{data_type, fixtures, Dim, OnnxModel};
 use crate::runtime::available_or_skip;
+use freespace_onnx::{data_type, fixtures, Dim, OnnxModel};
 
 fn cfg() -> SessionConfig {
     SessionConfig::with_threads(1)
@@ -307,14 +307,7 @@ fn seg_manifest(role: Role, output: &str, size: SizePolicy, fit: Fit) -> Manifes
     m.depth = None;
     m.input = input("pixel_values", ColorRange::Unit, size, fit);
     match role {
-        Role::Segmenter => {
-            m.segmenter = Some(SegmenterSpec {
-                output: output.into(),
-                free_class: 1,
-                stride: 4,
-                activation: Activation::Softmax,
-            })
-        }
+        Role::Segmenter => m.segmenter = Some(SegmenterSpec::new(output, 1, 4)),
         _ => {
             m.semantic_prior = Some(SemanticPriorSpec {
                 output: output.into(),
