@@ -13,12 +13,13 @@ use std::path::Path;
 
 use freespace_train::segformer::{self, SegformerConfig};
 
-use freespace_labeller::models::manifest::{
-    Activation, ColorRange, Fit, InputSpec, Layout, Role, SegmenterSpec, SizePolicy, IMAGENET_MEAN, IMAGENET_STD,
-};
-use freespace_labeller::models::Manifest;
 use crate::builder::{Attr, GraphBuilder};
 use crate::{data_type::FLOAT, Dim, OnnxError, OnnxModel};
+use freespace_labeller::models::manifest::{
+    ColorRange, Fit, InputSpec, Layout, Role, SegmenterSpec, SizePolicy, IMAGENET_MEAN,
+    IMAGENET_STD,
+};
+use freespace_labeller::models::Manifest;
 use freespace_labeller::runtime::RuntimeError;
 
 /// Why an export failed.
@@ -170,8 +171,18 @@ pub fn export_frozen_head(
     Ok(m)
 }
 
+/// The manifest's `fit` for a model trained on `fit` views (the model layer then feeds it the
+/// way it was trained: letterboxed views are padded bottom/right with the default grey).
+pub fn manifest_fit(fit: freespace_train::data::Fit) -> Fit {
+    match fit {
+        freespace_train::data::Fit::Stretch => Fit::Stretch,
+        freespace_train::data::Fit::Letterbox => Fit::Letterbox,
+    }
+}
+
 /// The manifest of an exported SegFormer-B0 (`freespace train --arch segformer-b0`): a
-/// `size`² stretched ImageNet-normalised input, `logits` at stride 4, class 1 = free.
+/// `size`² ImageNet-normalised input (stretched; set `input.fit` with [`manifest_fit`] for
+/// letterboxed training), `logits` at stride 4, class 1 = free.
 pub fn segformer_manifest(file: &str, size: usize) -> Manifest {
     Manifest {
         role: Role::Segmenter,
@@ -185,7 +196,10 @@ pub fn segformer_manifest(file: &str, size: usize) -> Manifest {
             range: ColorRange::Unit,
             mean: Some(IMAGENET_MEAN),
             std: Some(IMAGENET_STD),
-            size: SizePolicy::Fixed { width: size as u32, height: size as u32 },
+            size: SizePolicy::Fixed {
+                width: size as u32,
+                height: size as u32,
+            },
             fit: Fit::Stretch,
             pad: None,
         },
@@ -199,14 +213,27 @@ pub fn segformer_manifest(file: &str, size: usize) -> Manifest {
 /// The manifest of an exported frozen-backbone head (`freespace train --arch frozen-head`):
 /// the backbone's input at a fixed `size`², `logits` at `stride` input pixels per cell, class
 /// 1 = free. `features` names the backbone folder, `backbone` its ONNX file (for `source`).
-pub fn frozen_head_manifest(backbone_manifest: &Manifest, features: &str, backbone: &Path, file: &str, size: usize, stride: u32) -> Manifest {
+pub fn frozen_head_manifest(
+    backbone_manifest: &Manifest,
+    features: &str,
+    backbone: &Path,
+    file: &str,
+    size: usize,
+    stride: u32,
+) -> Manifest {
     let mut m = backbone_manifest.clone();
     m.role = Role::Segmenter;
     m.file = file.into();
     m.name = None;
     m.description = format!("frozen {features} backbone + SegFormer-style MLP head trained by freespace train (1 = free)");
-    m.source = format!("freespace train --arch frozen-head on {}", backbone.display());
-    m.input.size = SizePolicy::Fixed { width: size as u32, height: size as u32 };
+    m.source = format!(
+        "freespace train --arch frozen-head on {}",
+        backbone.display()
+    );
+    m.input.size = SizePolicy::Fixed {
+        width: size as u32,
+        height: size as u32,
+    };
     m.features = None;
     m.segmenter = Some(segmenter_spec(stride));
     m
@@ -214,7 +241,7 @@ pub fn frozen_head_manifest(backbone_manifest: &Manifest, features: &str, backbo
 
 /// Two-class soft-max logits named `logits`, class 1 = free.
 fn segmenter_spec(stride: u32) -> SegmenterSpec {
-    SegmenterSpec { output: "logits".into(), free_class: 1, stride, activation: Activation::Softmax }
+    SegmenterSpec::new("logits", 1, stride)
 }
 
 type Weights = BTreeMap<String, (Vec<usize>, Vec<f32>)>;
@@ -275,8 +302,20 @@ impl Ex<'_> {
     }
     /// An attention projection `prefix.{weight,bias}` of `[N, n, C]`, split into `heads` heads
     /// of `d` channels (`[N, n, heads, d]`) and transposed by `perm`.
-    fn heads(&mut self, x: &str, prefix: &str, n: i64, heads: usize, d: usize, perm: &[i64]) -> Result<String> {
-        let y = self.linear(x, &format!("{prefix}.weight"), Some(&format!("{prefix}.bias")))?;
+    fn heads(
+        &mut self,
+        x: &str,
+        prefix: &str,
+        n: i64,
+        heads: usize,
+        d: usize,
+        perm: &[i64],
+    ) -> Result<String> {
+        let y = self.linear(
+            x,
+            &format!("{prefix}.weight"),
+            Some(&format!("{prefix}.bias")),
+        )?;
         let y = self.reshape(&y, &[0, n, heads as i64, d as i64]);
         Ok(self.transpose(&y, perm))
     }
@@ -301,7 +340,15 @@ impl Ex<'_> {
         ))
     }
     /// A square `k×k` convolution with weights `prefix.weight` and bias `prefix.bias`.
-    fn conv(&mut self, x: &str, prefix: &str, k: usize, stride: usize, pad: usize, group: usize) -> Result<String> {
+    fn conv(
+        &mut self,
+        x: &str,
+        prefix: &str,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        group: usize,
+    ) -> Result<String> {
         let wn = self.init(&format!("{prefix}.weight"))?;
         let bn = self.init(&format!("{prefix}.bias"))?;
         let (k, s, p) = (k as i64, stride as i64, pad as i64);
@@ -376,7 +423,9 @@ fn export_decoder(e: &mut Ex<'_>, feats: &[(String, usize, usize, usize)]) -> Re
     let mut bias_sum = vec![0f64; dim];
     let mut mats = Vec::new();
     for (i, (_, c, _, _)) in feats.iter().enumerate() {
-        let (ls, l) = e.get(&format!("decode_head.linear_c.{i}.proj.weight"))?.clone();
+        let (ls, l) = e
+            .get(&format!("decode_head.linear_c.{i}.proj.weight"))?
+            .clone();
         if ls != [dim, *c] {
             return Err(ExportError::WeightShape {
                 name: format!("decode_head.linear_c.{i}.proj.weight"),
@@ -384,7 +433,10 @@ fn export_decoder(e: &mut Ex<'_>, feats: &[(String, usize, usize, usize)]) -> Re
                 want: format!("[{dim}, {c}]"),
             });
         }
-        let b = e.get(&format!("decode_head.linear_c.{i}.proj.bias"))?.1.clone();
+        let b = e
+            .get(&format!("decode_head.linear_c.{i}.proj.bias"))?
+            .1
+            .clone();
         // The concatenation is coarsest first, so stage i's block of fuse columns is nst-1-i.
         let off = (nst - 1 - i) * dim;
         let mut a = vec![0f32; dim * c];
@@ -513,7 +565,14 @@ pub fn export_segformer(
         for j in 0..cfg.depths[i] {
             let b = format!("segformer.encoder.block.{i}.{j}");
             let xn = e.layer_norm(&t, &format!("{b}.layer_norm_1"), segformer::LN_EPS)?;
-            let q = e.heads(&xn, &format!("{b}.attention.self.query"), n, heads, d, &[0, 2, 1, 3])?;
+            let q = e.heads(
+                &xn,
+                &format!("{b}.attention.self.query"),
+                n,
+                heads,
+                d,
+                &[0, 2, 1, 3],
+            )?;
             let (kv, nk) = if sr > 1 {
                 let m = e.transpose(&xn, &[0, 2, 1]);
                 let m = e.reshape(&m, &[0, c as i64, hh as i64, ww as i64]);
@@ -532,8 +591,22 @@ pub fn export_segformer(
             } else {
                 (xn.clone(), n)
             };
-            let k_ = e.heads(&kv, &format!("{b}.attention.self.key"), nk, heads, d, &[0, 2, 3, 1])?;
-            let v = e.heads(&kv, &format!("{b}.attention.self.value"), nk, heads, d, &[0, 2, 1, 3])?;
+            let k_ = e.heads(
+                &kv,
+                &format!("{b}.attention.self.key"),
+                nk,
+                heads,
+                d,
+                &[0, 2, 3, 1],
+            )?;
+            let v = e.heads(
+                &kv,
+                &format!("{b}.attention.self.value"),
+                nk,
+                heads,
+                d,
+                &[0, 2, 1, 3],
+            )?;
             let sc = e.g.op("MatMul", &[&q, &k_], vec![]);
             let scale = e.const_f32(&[], &[1.0 / (d as f32).sqrt()]);
             let sc = e.g.op("Mul", &[&sc, &scale], vec![]);
@@ -559,9 +632,11 @@ pub fn export_segformer(
             let m = e.reshape(&m, &[0, hid as i64, hh as i64, ww as i64]);
             let m = e.conv(&m, &format!("{b}.mlp.dwconv.dwconv"), 3, 1, 1, hid)?;
             // Exact (erf) GELU, the opset-20 operator.
-            let m = e
-                .g
-                .op("Gelu", &[&m], vec![("approximate", Attr::Str("none".into()))]);
+            let m = e.g.op(
+                "Gelu",
+                &[&m],
+                vec![("approximate", Attr::Str("none".into()))],
+            );
             let m = e.reshape(&m, &[0, hid as i64, n]);
             let m = e.linear_cf(
                 &m,
@@ -667,8 +742,9 @@ mod tests {
                 .to_vec1::<f32>()
                 .unwrap();
             let both: Vec<f32> = xs2.iter().chain(&ys).copied().collect();
-            let t = ort::value::Tensor::from_array(([2usize, 3, size, size], both.into_boxed_slice()))
-                .unwrap();
+            let t =
+                ort::value::Tensor::from_array(([2usize, 3, size, size], both.into_boxed_slice()))
+                    .unwrap();
             let out = s.run(ort::inputs!["pixel_values" => t]).unwrap();
             let (shape, got) = out["logits"].try_extract_tensor::<f32>().unwrap();
             assert_eq!(shape[0], 2);
@@ -688,7 +764,10 @@ mod tests {
         let mut host = p.to_host().unwrap();
         host.retain(|(n, _, _)| n != "decode_head.linear_fuse.weight");
         let e = export_segformer(&cfg, &host, 32).unwrap_err();
-        assert!(e.to_string().contains("decode_head.linear_fuse.weight"), "{e}");
+        assert!(
+            e.to_string().contains("decode_head.linear_fuse.weight"),
+            "{e}"
+        );
         let mut host = p.to_host().unwrap();
         for (n, s, d) in host.iter_mut() {
             if n == "decode_head.linear_c.0.proj.weight" {
@@ -703,8 +782,16 @@ mod tests {
     #[test]
     fn manifest_parses_as_segmenter() {
         let m = segformer_manifest("model.onnx", 224);
-        let m = freespace_labeller::models::Manifest::parse(&m.to_toml(), Path::new("manifest.toml")).unwrap();
-        assert_eq!(m.input.size, SizePolicy::Fixed { width: 224, height: 224 });
+        let m =
+            freespace_labeller::models::Manifest::parse(&m.to_toml(), Path::new("manifest.toml"))
+                .unwrap();
+        assert_eq!(
+            m.input.size,
+            SizePolicy::Fixed {
+                width: 224,
+                height: 224
+            }
+        );
         assert_eq!(m.role, freespace_labeller::models::Role::Segmenter);
         assert_eq!(m.segmenter.unwrap().free_class, 1);
     }

@@ -10,6 +10,7 @@ pub mod builder;
 pub mod efficientnet;
 pub mod export;
 pub mod fixtures;
+pub mod frozen_head;
 pub mod import;
 pub mod info;
 pub mod install;

@@ -1,10 +1,18 @@
-//! Training pairs: `<stem>.{png,jpg,jpeg}` photos and `<stem>.png` masks, checked before any
-//! work starts, and augmentation (horizontal flip, scale-crop, colour jitter).
+//! Training pairs: `<stem>.{png,jpg,jpeg}` photos and `<stem>.png` targets, checked before any
+//! work starts, and the training views: stretched or letterboxed to a square, with
+//! augmentation (horizontal flip, scale-crop, colour jitter).
 //!
-//! Mask rule: a mask is a single-channel (or grey RGB) PNG of the photo's size holding at most
-//! two values, one of them 0: **0 = not free, the non-zero value (255 from `freespace label`,
-//! or 1) = free**. A mask with more than two distinct values, or two non-zero values, is rejected
-//! (it is a label map, an anti-aliased resize or a JPEG-damaged mask, not a binary mask).
+//! Two kinds of target ([`TargetKind`]):
+//! - **masks**: a single-channel (or grey RGB) PNG of the photo's size holding at most two
+//!   values, one of them 0: **0 = not free, the non-zero value (255 from `freespace label`, or
+//!   1) = free**. A mask with more than two distinct values, or two non-zero values, is
+//!   rejected (it is a label map, an anti-aliased resize or a JPEG-damaged mask).
+//! - **probabilities** (soft targets, `freespace label --probabilities`): a 16-bit greyscale
+//!   PNG of the photo's size, value `v` = free-space probability `v / 65535`. Anything else
+//!   (8-bit, colour, another size) is rejected.
+//!
+//! In memory a target pixel is a byte ([`FREE`] · p rounded, so 0 = surely not free and 254 =
+//! surely free) or [`IGNORE`] (letterbox padding: no loss, not scored).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,15 +20,69 @@ use std::path::{Path, PathBuf};
 use crate::rng::Rng;
 use crate::TrainError;
 
-/// One photo with its binary mask.
+/// Target byte of a surely free pixel; `v / FREE` is the free-space probability.
+pub const FREE: u8 = 254;
+/// Target byte of a pixel without a target (letterbox padding).
+pub const IGNORE: u8 = 255;
+
+/// The free-space probability of a target byte (`None` for [`IGNORE`]).
+pub fn target_prob(v: u8) -> Option<f32> {
+    (v != IGNORE).then(|| v as f32 / FREE as f32)
+}
+
+/// The loss weight of a target byte: its certainty `|2p − 1|` (1 for a hard mask pixel, 0 for
+/// p = 0.5), or 0 when the certainty is below `min_certainty` or the pixel is [`IGNORE`]d.
+/// Pixels the teacher was unsure about count less; `min_certainty` drops them altogether.
+pub fn target_weight(v: u8, min_certainty: f32) -> f32 {
+    match target_prob(v) {
+        Some(p) => {
+            let c = (2.0 * p - 1.0).abs();
+            if c < min_certainty {
+                0.0
+            } else {
+                c
+            }
+        }
+        None => 0.0,
+    }
+}
+
+/// Whether a target byte counts as free for IoU (p > 0.5).
+pub fn target_is_free(v: u8) -> bool {
+    v != IGNORE && v > FREE / 2
+}
+
+/// What the target PNGs hold.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TargetKind {
+    /// Binary masks (0 = not free, one non-zero value = free).
+    #[default]
+    Masks,
+    /// 16-bit probability PNGs (`v / 65535`).
+    Probabilities,
+}
+
+/// How a photo is mapped onto the square training input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Fit {
+    /// Resize to the square (the aspect ratio changes).
+    Stretch,
+    /// Keep the aspect ratio: the longer side fills the square, the rest (bottom or right) is
+    /// mid-grey padding with [`IGNORE`] targets, as the model layer's `fit = "letterbox"` feeds
+    /// the exported model.
+    #[default]
+    Letterbox,
+}
+
+/// One photo with its target.
 #[derive(Debug, Clone)]
 pub struct Sample {
-    /// File stem shared by photo and mask.
+    /// File stem shared by photo and target.
     pub stem: String,
     /// RGB bytes, row-major.
     pub rgb: Vec<u8>,
-    /// 1 = free, 0 = not free.
-    pub mask: Vec<u8>,
+    /// Target bytes (module docs): 0 … [`FREE`] = free-space probability · 254.
+    pub target: Vec<u8>,
     /// Width.
     pub width: usize,
     /// Height.
@@ -147,12 +209,60 @@ fn preview(v: &[&String]) -> String {
     s.join(", ")
 }
 
-/// Decodes and validates every pair (size match, binary masks).
-pub fn load(pairs: &[(String, PathBuf, PathBuf)]) -> Result<Vec<Sample>, TrainError> {
+/// Decodes and validates every pair (size match, the target rule of `kind`).
+pub fn load(
+    pairs: &[(String, PathBuf, PathBuf)],
+    kind: TargetKind,
+) -> Result<Vec<Sample>, TrainError> {
     pairs
         .iter()
-        .map(|(stem, ip, mp)| load_one(stem, ip, mp))
+        .map(|(stem, ip, mp)| match kind {
+            TargetKind::Masks => load_one(stem, ip, mp),
+            TargetKind::Probabilities => load_soft(stem, ip, mp),
+        })
         .collect()
+}
+
+fn load_soft(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
+    let img = image::open(ip)
+        .map_err(|e| TrainError::Image {
+            path: ip.to_path_buf(),
+            message: e.to_string(),
+        })?
+        .to_rgb8();
+    let m = image::open(mp).map_err(|e| TrainError::Image {
+        path: mp.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let image::DynamicImage::ImageLuma16(m) = m else {
+        return Err(TrainError::Data(format!(
+            "{} is {:?}, not a 16-bit greyscale probability PNG (value / 65535); write them with `freespace label --probabilities DIR`, or train on 0/255 masks with --masks",
+            mp.display(),
+            m.color()
+        )));
+    };
+    if (m.width(), m.height()) != (img.width(), img.height()) {
+        return Err(TrainError::Data(format!(
+            "probability PNG {} is {}x{} but its photo {} is {}x{}; write it from the same photo with `freespace label --probabilities`",
+            mp.display(),
+            m.width(),
+            m.height(),
+            ip.display(),
+            img.width(),
+            img.height()
+        )));
+    }
+    let target = m
+        .pixels()
+        .map(|p| ((p[0] as f32 / 65535.0) * FREE as f32).round() as u8)
+        .collect();
+    Ok(Sample {
+        stem: stem.to_string(),
+        rgb: img.into_raw(),
+        target,
+        width: m.width() as usize,
+        height: m.height() as usize,
+    })
 }
 
 fn load_one(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
@@ -199,7 +309,7 @@ fn load_one(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
     Ok(Sample {
         stem: stem.to_string(),
         rgb: img.into_raw(),
-        mask: raw.iter().map(|&v| u8::from(v != 0)).collect(),
+        target: raw.iter().map(|&v| if v != 0 { FREE } else { 0 }).collect(),
         width: m.width() as usize,
         height: m.height() as usize,
     })
@@ -231,9 +341,27 @@ impl Augment {
     };
 }
 
-/// A `size`×`size` training view of a sample: RGB in [0,1] as CHW f32 and the mask (0/1),
-/// resized bilinearly (photo) and by nearest neighbour (mask).
-pub fn view(s: &Sample, size: usize, aug: Augment, rng: &mut Rng) -> (Vec<f32>, Vec<u8>) {
+/// A `size`×`size` training view of a sample: RGB in [0,1] as CHW f32 and the target bytes,
+/// resized bilinearly (photo) and by nearest neighbour (target). With [`Fit::Letterbox`] the
+/// (augmented) crop keeps its aspect ratio at the top left and the rest is grey 0.5 with
+/// [`IGNORE`] targets.
+pub fn view(s: &Sample, size: usize, aug: Augment, fit: Fit, rng: &mut Rng) -> (Vec<f32>, Vec<u8>) {
+    render(s, size, aug, fit, rng, None)
+}
+
+/// The unaugmented view, mirrored left to right.
+pub fn view_flipped(s: &Sample, size: usize, fit: Fit) -> (Vec<f32>, Vec<u8>) {
+    render(s, size, Augment::NONE, fit, &mut Rng::new(0), Some(true))
+}
+
+fn render(
+    s: &Sample,
+    size: usize,
+    aug: Augment,
+    fit: Fit,
+    rng: &mut Rng,
+    force_flip: Option<bool>,
+) -> (Vec<f32>, Vec<u8>) {
     let f = if aug.scale.0 < aug.scale.1 {
         rng.range(aug.scale.0, aug.scale.1)
     } else {
@@ -244,6 +372,7 @@ pub fn view(s: &Sample, size: usize, aug: Augment, rng: &mut Rng) -> (Vec<f32>, 
     let x0 = rng.uniform() * (s.width as f32 - cw);
     let y0 = rng.uniform() * (s.height as f32 - ch);
     let flip = aug.flip && rng.uniform() < 0.5;
+    let flip = force_flip.unwrap_or(flip);
     let (b, c, sat) = if aug.jitter > 0.0 {
         (
             rng.range(1.0 - aug.jitter, 1.0 + aug.jitter),
@@ -253,17 +382,29 @@ pub fn view(s: &Sample, size: usize, aug: Augment, rng: &mut Rng) -> (Vec<f32>, 
     } else {
         (1.0, 1.0, 1.0)
     };
+    // The content area: the whole square, or the crop scaled so its longer side fills it.
+    let (out_w, out_h) = match fit {
+        Fit::Stretch => (size, size),
+        Fit::Letterbox => {
+            let k = size as f32 / cw.max(ch);
+            (
+                ((cw * k).round() as usize).clamp(1, size),
+                ((ch * k).round() as usize).clamp(1, size),
+            )
+        }
+    };
     let n = size * size;
-    let mut img = vec![0f32; 3 * n];
-    let mut mask = vec![0u8; n];
+    let mut img = vec![0.5f32; 3 * n];
+    let mut target = vec![IGNORE; n];
     let px = |x: usize, y: usize, k: usize| s.rgb[(y * s.width + x) * 3 + k] as f32 / 255.0;
-    for oy in 0..size {
-        for ox in 0..size {
-            let oxx = if flip { size - 1 - ox } else { ox };
-            let sx =
-                (x0 + (oxx as f32 + 0.5) * cw / size as f32 - 0.5).clamp(0.0, (s.width - 1) as f32);
-            let sy =
-                (y0 + (oy as f32 + 0.5) * ch / size as f32 - 0.5).clamp(0.0, (s.height - 1) as f32);
+    for oy in 0..out_h {
+        for ox in 0..out_w {
+            // Flip mirrors the content, which stays at the top left.
+            let oxx = if flip { out_w - 1 - ox } else { ox };
+            let sx = (x0 + (oxx as f32 + 0.5) * cw / out_w as f32 - 0.5)
+                .clamp(0.0, (s.width - 1) as f32);
+            let sy = (y0 + (oy as f32 + 0.5) * ch / out_h as f32 - 0.5)
+                .clamp(0.0, (s.height - 1) as f32);
             let (ix, iy) = (sx.floor() as usize, sy.floor() as usize);
             let (jx, jy) = ((ix + 1).min(s.width - 1), (iy + 1).min(s.height - 1));
             let (fx, fy) = (sx - ix as f32, sy - iy as f32);
@@ -287,18 +428,23 @@ pub fn view(s: &Sample, size: usize, aug: Augment, rng: &mut Rng) -> (Vec<f32>, 
                 (sx.round() as usize).min(s.width - 1),
                 (sy.round() as usize).min(s.height - 1),
             );
-            mask[oy * size + ox] = s.mask[ny * s.width + nx];
+            target[oy * size + ox] = s.target[ny * s.width + nx];
         }
     }
-    (img, mask)
+    (img, target)
 }
 
-/// Free-space IoU of a prediction against a mask (both 0/1); 1 when both are empty.
+/// Free-space IoU of a 0/1 prediction against target bytes ([`target_is_free`]), over the
+/// pixels that are not [`IGNORE`]d; 1 when both are empty.
 pub fn iou(pred: &[u8], gt: &[u8]) -> f64 {
     let (mut i, mut u) = (0usize, 0usize);
     for (&p, &g) in pred.iter().zip(gt) {
-        i += usize::from(p != 0 && g != 0);
-        u += usize::from(p != 0 || g != 0);
+        if g == IGNORE {
+            continue;
+        }
+        let (p, g) = (p != 0, target_is_free(g));
+        i += usize::from(p && g);
+        u += usize::from(p || g);
     }
     if u == 0 {
         1.0
@@ -336,15 +482,40 @@ mod tests {
         assert!(e.contains("have no photo") && e.contains('c'), "{e}");
         std::fs::remove_file(m.join("c.png")).unwrap();
         let pairs = pair(&i, &m, None).unwrap();
-        let e = load(&pairs).unwrap_err().to_string();
+        let e = load(&pairs, TargetKind::Masks).unwrap_err().to_string();
         assert!(e.contains("is 8x5 but its photo"), "{e}");
         write_png(&m.join("b.png"), 8, 6, |x, _| (x * 30) as u8);
-        let e = load(&pairs).unwrap_err().to_string();
+        let e = load(&pairs, TargetKind::Masks).unwrap_err().to_string();
         assert!(e.contains("not binary"), "{e}");
         write_png(&m.join("b.png"), 8, 6, |x, _| u8::from(x > 2));
-        let s = load(&pairs).unwrap();
-        assert_eq!(s[0].mask.iter().filter(|&&v| v == 1).count(), 24);
-        assert_eq!(s[1].mask.iter().filter(|&&v| v == 1).count(), 30);
+        let s = load(&pairs, TargetKind::Masks).unwrap();
+        assert_eq!(s[0].target.iter().filter(|&&v| v == FREE).count(), 24);
+        assert_eq!(s[1].target.iter().filter(|&&v| v == FREE).count(), 30);
+        // Probability targets must be the documented 16-bit PNGs of the photo's size.
+        let e = load(&pairs, TargetKind::Probabilities)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("not a 16-bit greyscale probability PNG") && e.contains("--probabilities"),
+            "{e}"
+        );
+        let p16 = |p: &Path, w: u32, h: u32| {
+            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(w, h, |x, _| {
+                image::Luma([(x * 65535 / 7) as u16])
+            })
+            .save(p)
+            .unwrap()
+        };
+        p16(&m.join("a.png"), 8, 6);
+        p16(&m.join("b.png"), 8, 5);
+        let e = load(&pairs, TargetKind::Probabilities)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("is 8x5 but its photo"), "{e}");
+        p16(&m.join("b.png"), 8, 6);
+        let s = load(&pairs, TargetKind::Probabilities).unwrap();
+        let row: Vec<u8> = s[0].target[..8].to_vec();
+        assert_eq!(row, [0, 36, 73, 109, 145, 181, 218, 254]);
     }
 
     #[test]
@@ -357,12 +528,14 @@ mod tests {
                     [v, v, v]
                 })
                 .collect(),
-            mask: (0..40 * 30).map(|i| u8::from(i % 40 >= 20)).collect(),
+            target: (0..40 * 30)
+                .map(|i| if i % 40 >= 20 { FREE } else { 0 })
+                .collect(),
             width: 40,
             height: 30,
         };
-        let (a, am) = view(&s, 16, Augment::TRAIN, &mut Rng::new(4));
-        let (b, bm) = view(&s, 16, Augment::TRAIN, &mut Rng::new(4));
+        let (a, am) = view(&s, 16, Augment::TRAIN, Fit::Stretch, &mut Rng::new(4));
+        let (b, bm) = view(&s, 16, Augment::TRAIN, Fit::Stretch, &mut Rng::new(4));
         assert_eq!(a, b);
         assert_eq!(am, bm);
         // Bright pixels are the free ones whatever the flip/crop (no jitter here).
@@ -370,17 +543,37 @@ mod tests {
             jitter: 0.0,
             ..Augment::TRAIN
         };
-        for seed in 0..6 {
-            let (img, m) = view(&s, 16, aug, &mut Rng::new(seed));
-            for (k, &mv) in m.iter().enumerate() {
-                if img[k] > 0.9 {
-                    assert_eq!(mv, 1)
-                }
-                if img[k] < 0.1 {
-                    assert_eq!(mv, 0)
+        for fit in [Fit::Stretch, Fit::Letterbox] {
+            for seed in 0..6 {
+                let (img, m) = view(&s, 16, aug, fit, &mut Rng::new(seed));
+                for (k, &mv) in m.iter().enumerate() {
+                    if img[k] > 0.9 {
+                        assert_eq!(mv, FREE)
+                    }
+                    if img[k] < 0.1 {
+                        assert_eq!(mv, 0)
+                    }
                 }
             }
         }
-        assert_eq!(iou(&[1, 1, 0], &[1, 0, 0]), 0.5);
+        // Letterbox: a 40×30 photo fills 16×12 at the top; the bottom 4 rows are padding.
+        let (img, m) = view(&s, 16, Augment::NONE, Fit::Letterbox, &mut Rng::new(0));
+        assert!(m[..16 * 12].iter().all(|&v| v != IGNORE));
+        assert!(m[16 * 12..].iter().all(|&v| v == IGNORE));
+        assert!(img[16 * 12..16 * 16].iter().all(|&v| v == 0.5));
+        let (fimg, fm) = view_flipped(&s, 16, Fit::Letterbox);
+        for y in 0..12 {
+            for x in 0..16 {
+                assert_eq!(fm[y * 16 + x], m[y * 16 + 15 - x]);
+                assert_eq!(fimg[y * 16 + x], img[y * 16 + 15 - x]);
+            }
+        }
+        assert_eq!(iou(&[1, 1, 0], &[FREE, 0, 0]), 0.5);
+        assert_eq!(iou(&[1, 1, 0], &[FREE, IGNORE, 0]), 1.0);
+        assert_eq!(target_weight(FREE, 0.0), 1.0);
+        assert_eq!(target_weight(127, 0.0), 0.0);
+        assert_eq!(target_weight(IGNORE, 0.0), 0.0);
+        assert!((target_weight(190, 0.0) - 0.496).abs() < 0.01);
+        assert_eq!(target_weight(190, 0.6), 0.0);
     }
 }

@@ -10,14 +10,14 @@ use crate::segformer::{decoder, decoder_param_shapes, init_params, Mode};
 use crate::trainer::{predict_mask, Task};
 use crate::TrainError;
 
-/// Cached features of one image view: maps `[1,C_i,h_i,w_i]` (finest first) and its 0/1 mask at
-/// `size`².
+/// Cached features of one image view: maps `[1,C_i,h_i,w_i]` (finest first) and its target
+/// bytes at `size`² ([`crate::data`]'s encoding).
 #[derive(Debug, Clone)]
 pub struct CachedView {
     /// Feature maps, finest first.
     pub feats: Vec<Tensor>,
-    /// Mask (0/1), `size`×`size`.
-    pub mask: Vec<u8>,
+    /// Target bytes, `size`×`size`.
+    pub target: Vec<u8>,
 }
 
 /// Head parameters for inputs with `in_channels` (finest first).
@@ -63,7 +63,10 @@ impl Task for FrozenHeadTask {
             let parts: Vec<&Tensor> = views.iter().map(|v| &v.feats[s]).collect();
             feats.push(Tensor::cat(&parts, 0)?);
         }
-        let masks = views.iter().flat_map(|v| v.mask.iter().copied()).collect();
+        let masks = views
+            .iter()
+            .flat_map(|v| v.target.iter().copied())
+            .collect();
         Ok((decoder(p, &feats, Mode::Train)?, masks, self.size))
     }
     fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
@@ -74,7 +77,7 @@ impl Task for FrozenHeadTask {
         let logits = decoder(p, &v.feats, Mode::Eval)?;
         Ok((
             predict_mask(&logits, self.size, self.size, 1)?,
-            v.mask.clone(),
+            v.target.clone(),
         ))
     }
 }
@@ -95,15 +98,21 @@ mod tests {
                 .map(|i| if i / 8 >= split { 1.0 } else { -1.0 })
                 .collect();
             let f16: Vec<f32> = (0..16).map(|_| rng.normal()).collect();
-            let mask: Vec<u8> = (0..32 * 32)
-                .map(|i| u8::from(i / 32 / 4 >= split))
+            let target: Vec<u8> = (0..32 * 32)
+                .map(|i| {
+                    if i / 32 / 4 >= split {
+                        crate::data::FREE
+                    } else {
+                        0
+                    }
+                })
                 .collect();
             CachedView {
                 feats: vec![
                     Tensor::from_vec(f8, (1, 1, 8, 8), &Device::Cpu).unwrap(),
                     Tensor::from_vec(f16, (1, 1, 4, 4), &Device::Cpu).unwrap(),
                 ],
-                mask,
+                target,
             }
         };
         let train_v: Vec<Vec<CachedView>> = (0..6).map(|_| vec![mk(&mut rng)]).collect();
@@ -126,6 +135,7 @@ mod tests {
             checkpoint_dir: dir.path().to_path_buf(),
             arch: "head".into(),
             stop_after: None,
+            min_certainty: 0.0,
         };
         let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
         let best = s.best.unwrap().0;

@@ -1,13 +1,15 @@
 //! The training loop: SGD with momentum and weight decay (PyTorch semantics), polynomial
 //! learning-rate decay, pixel-wise cross-entropy on logits bilinearly upsampled to the label
-//! size, validation IoU per epoch, early stopping, checkpoints and resume.
+//! size — against soft targets, each pixel weighted by its certainty
+//! ([`crate::data::target_weight`]) — validation IoU per epoch, early stopping, checkpoints
+//! and resume.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::data::iou;
+use crate::data::{iou, target_prob, target_weight, Fit};
 use crate::ops;
 use crate::params::{read_safetensors, save_safetensors, Params};
 use crate::rng::Rng;
@@ -20,14 +22,15 @@ pub trait Task {
     fn train_len(&self) -> usize;
     /// Validation items.
     fn val_len(&self) -> usize;
-    /// Logits `[B,K,h,w]` and 0/1 targets `[B,S,S]` (as u8 row-major) of a training batch.
+    /// Logits `[B,K,h,w]` and target bytes `[B,S,S]` (row-major, [`crate::data`]'s encoding)
+    /// of a training batch.
     fn train_batch(
         &self,
         p: &Params,
         idx: &[usize],
         rng: &mut Rng,
     ) -> Result<(Tensor, Vec<u8>, usize), TrainError>;
-    /// Predicted and reference 0/1 masks of validation item `i` (same size).
+    /// Predicted 0/1 mask and reference target bytes of validation item `i` (same size).
     fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError>;
 }
 
@@ -55,6 +58,9 @@ pub struct TrainConfig {
     /// Stop after this many epochs in this call (the schedule still spans `epochs`; resume
     /// continues it), for time-boxed runs.
     pub stop_after: Option<usize>,
+    /// Pixels whose target certainty `|2p − 1|` is below this get no loss (0 = keep every
+    /// pixel, weighted by its certainty; hard masks have certainty 1).
+    pub min_certainty: f32,
 }
 
 /// Per-epoch report.
@@ -91,21 +97,48 @@ pub struct Summary {
     pub stopped_early: bool,
 }
 
-/// Mean pixel cross-entropy of `logits` `[B,K,h,w]` against 0/1 targets `[B,S,S]`.
-pub fn cross_entropy(logits: &Tensor, targets: &[u8], size: usize) -> Result<Tensor, TrainError> {
+/// Weighted mean pixel cross-entropy of two-class `logits` `[B,2,h,w]` against soft target
+/// bytes `[B,S,S]`: `−Σ w (p log q₁ + (1 − p) log q₀) / Σ w`, with `p` the target's
+/// free-space probability and `w` its [`target_weight`]. For 0/1 masks this is the plain mean
+/// cross-entropy; a batch with no weight left has loss 0.
+pub fn cross_entropy(
+    logits: &Tensor,
+    targets: &[u8],
+    size: usize,
+    min_certainty: f32,
+) -> Result<Tensor, TrainError> {
     let (b, k, _, _) = logits.dims4()?;
+    if k != 2 {
+        return Err(TrainError::Config(format!(
+            "soft-target cross-entropy needs 2 classes, the model has {k}"
+        )));
+    }
+    let n = size * size;
+    if targets.len() != b * n {
+        return Err(TrainError::Config(format!(
+            "{} target pixels for a batch of {b} × {size}²",
+            targets.len()
+        )));
+    }
     let up = ops::upsample_bilinear(logits, size, size)?;
     let logp = ops::log_softmax_dim1(&up)?;
-    let n = size * size;
-    let mut onehot = vec![0f32; b * k * n];
+    let mut soft = vec![0f32; b * k * n];
+    let mut total = 0f64;
     for bi in 0..b {
         for px in 0..n {
-            let c = (targets[bi * n + px] as usize).min(k - 1);
-            onehot[(bi * k + c) * n + px] = 1.0;
+            let v = targets[bi * n + px];
+            let w = target_weight(v, min_certainty);
+            if w == 0.0 {
+                continue;
+            }
+            let p = target_prob(v).unwrap_or(0.0);
+            soft[(bi * k) * n + px] = w * (1.0 - p);
+            soft[(bi * k + 1) * n + px] = w * p;
+            total += w as f64;
         }
     }
-    let oh = Tensor::from_vec(onehot, (b, k, size, size), &Device::Cpu)?.to_dtype(logp.dtype())?;
-    Ok(((logp * oh)?.sum_all()? * (-1.0 / (b * n) as f64))?)
+    let oh = Tensor::from_vec(soft, (b, k, size, size), &Device::Cpu)?.to_dtype(logp.dtype())?;
+    Ok(((logp * oh)?.sum_all()? * (-1.0 / total.max(1e-12)))?)
 }
 
 /// Arg-max class mask (0/1 for two classes) of logits `[1,K,h,w]` upsampled to `size`².
@@ -191,7 +224,7 @@ pub fn train(
             let it = epoch * per_epoch + bi;
             let lr = cfg.lr * (1.0 - it as f64 / total as f64).max(0.0).powf(0.9);
             let (logits, targets, size) = task.train_batch(p, idx, &mut rng)?;
-            let loss = cross_entropy(&logits, &targets, size)?;
+            let loss = cross_entropy(&logits, &targets, size, cfg.min_certainty)?;
             let l = loss.to_dtype(DType::F64)?.to_scalar::<f64>()?;
             if !l.is_finite() {
                 return Err(TrainError::Config(format!(
@@ -296,12 +329,19 @@ pub fn load_weights(p: &Params, path: &Path) -> Result<(), TrainError> {
 
 /// A checkpoint's tensors by name: `(shape, values)`.
 fn by_name(tensors: &[(String, Vec<usize>, Vec<f32>)]) -> BTreeMap<&str, (&Vec<usize>, &Vec<f32>)> {
-    tensors.iter().map(|(n, s, d)| (n.as_str(), (s, d))).collect()
+    tensors
+        .iter()
+        .map(|(n, s, d)| (n.as_str(), (s, d)))
+        .collect()
 }
 
 /// Sets every parameter of `p` from a checkpoint's tensors; a missing tensor or another shape is
 /// an error naming the parameter and the file.
-fn set_params(p: &Params, by: &BTreeMap<&str, (&Vec<usize>, &Vec<f32>)>, path: &Path) -> Result<(), TrainError> {
+fn set_params(
+    p: &Params,
+    by: &BTreeMap<&str, (&Vec<usize>, &Vec<f32>)>,
+    path: &Path,
+) -> Result<(), TrainError> {
     for (n, v) in p.iter() {
         let (s, d) = by
             .get(n.as_str())
@@ -341,6 +381,8 @@ pub struct SegformerTask<'a> {
     pub size: usize,
     /// Augmentation for training.
     pub aug: crate::data::Augment,
+    /// Stretch or letterbox (training and validation views, and the export's manifest).
+    pub fit: Fit,
 }
 
 impl SegformerTask<'_> {
@@ -355,7 +397,7 @@ impl SegformerTask<'_> {
         let mut x = Vec::with_capacity(items.len() * 3 * n);
         let mut m = Vec::with_capacity(items.len() * n);
         for s in items {
-            let (mut img, mask) = crate::data::view(s, self.size, aug, rng);
+            let (mut img, mask) = crate::data::view(s, self.size, aug, self.fit, rng);
             imagenet_normalise(&mut img, n);
             x.extend(img);
             m.extend(mask);
@@ -421,11 +463,13 @@ mod tests {
                         [v, v, v]
                     })
                     .collect();
-                let mask = (0..w * h).map(|i| u8::from(i / w >= h / 2)).collect();
+                let target = (0..w * h)
+                    .map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 })
+                    .collect();
                 Sample {
                     stem: format!("s{k}"),
                     rgb,
-                    mask,
+                    target,
                     width: w,
                     height: h,
                 }
@@ -443,6 +487,7 @@ mod tests {
             val: &data[..2],
             size: 32,
             aug: Augment::TRAIN,
+            fit: Fit::Letterbox,
         };
         let dir = tempfile::tempdir().unwrap();
         let tc = TrainConfig {
@@ -456,6 +501,7 @@ mod tests {
             checkpoint_dir: dir.path().join("a"),
             arch: "segformer-tiny".into(),
             stop_after: None,
+            min_certainty: 0.0,
         };
         let p = cfg.init(3).unwrap();
         let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
@@ -481,5 +527,46 @@ mod tests {
         for ((n, _, x), (_, _, y)) in a.iter().zip(&b) {
             assert_eq!(x, y, "{n}");
         }
+    }
+
+    #[test]
+    fn soft_cross_entropy_weights_by_certainty_and_ignores_padding() {
+        use crate::data::{FREE, IGNORE};
+        // Uniform logits: log q = ln 0.5 for both classes.
+        let logits = Tensor::zeros((1, 2, 2, 2), DType::F32, &Device::Cpu).unwrap();
+        let ce = |t: &[u8], m: f32| {
+            cross_entropy(&logits, t, 2, m)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let ln2 = std::f32::consts::LN_2;
+        assert!((ce(&[FREE, 0, FREE, 0], 0.0) - ln2).abs() < 1e-5);
+        // Padding adds nothing; an all-ignored batch has loss 0.
+        assert!((ce(&[FREE, IGNORE, IGNORE, IGNORE], 0.0) - ln2).abs() < 1e-5);
+        assert_eq!(ce(&[IGNORE; 4], 0.0), 0.0);
+        // Confident logits (pixels 0, 2 free; 1, 3 not): a wrong hard target costs more; an
+        // uncertain target (p = 0.5) has no weight; min_certainty drops p = 0.75 pixels.
+        let l = Tensor::from_vec(
+            vec![-2f32, 2.0, -2.0, 2.0, 2.0, -2.0, 2.0, -2.0],
+            (1, 2, 2, 2),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let ce2 = |t: &[u8], m: f32| {
+            cross_entropy(&l, t, 2, m)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let right = ce2(&[FREE, 0, FREE, 0], 0.0);
+        let wrong = ce2(&[0, FREE, 0, FREE], 0.0);
+        assert!(wrong > right * 10.0, "{right} {wrong}");
+        assert!(
+            (ce2(&[FREE, 127, 127, 127], 0.0) - right).abs() < 1e-5,
+            "p = 0.5 must not count"
+        );
+        assert_eq!(ce2(&[190; 4], 0.6), 0.0);
+        assert!(cross_entropy(&l, &[0], 2, 0.0).is_err());
     }
 }

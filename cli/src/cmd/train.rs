@@ -7,13 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use freespace_labeller::eval::read_stem_list;
-use freespace_labeller::models::manifest::FeatureKind;
-use freespace_labeller::models::preprocess::normalize_unit_chw;
-use freespace_labeller::models::Manifest;
-use freespace_onnx::export::{export_frozen_head, export_segformer, frozen_head_manifest, segformer_manifest};
+use freespace_onnx::export::{export_segformer, manifest_fit, segformer_manifest};
+use freespace_onnx::frozen_head::{self, FrozenHeadConfig};
 use freespace_onnx::OnnxModel;
-use freespace_train::data::{self, Augment};
-use freespace_train::head::{self, CachedView, FrozenHeadTask};
+use freespace_train::data::{self, Augment, Fit, TargetKind};
 use freespace_train::segformer::SegformerConfig;
 use freespace_train::trainer::{self, Event, SegformerTask, TrainConfig};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -31,15 +28,46 @@ pub enum Arch {
     FrozenHead,
 }
 
+/// `--fit`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum FitArg {
+    /// Keep the aspect ratio, pad the rest.
+    Letterbox,
+    /// Resize to the square.
+    Stretch,
+}
+
+impl From<FitArg> for Fit {
+    fn from(f: FitArg) -> Self {
+        match f {
+            FitArg::Letterbox => Fit::Letterbox,
+            FitArg::Stretch => Fit::Stretch,
+        }
+    }
+}
+
 /// `freespace train`.
 #[derive(Debug, Clone, PartialEq, Args)]
 pub struct TrainArgs {
     /// Training photos (`<stem>.png|jpg`).
     #[arg(long)]
     pub(crate) images: PathBuf,
-    /// Training masks (`<stem>.png`; 0 = not free, one non-zero value such as 255 = free).
+    /// Training masks (`<stem>.png`; 0 = not free, one non-zero value such as 255 = free), or
+    /// with --soft the 16-bit probability PNGs of `freespace label --probabilities`.
     #[arg(long)]
     pub(crate) masks: PathBuf,
+    /// The mask folders hold soft targets: 16-bit greyscale PNGs, free-space probability =
+    /// value / 65535 (`freespace label --probabilities DIR`). Each pixel's loss is weighted by
+    /// its certainty |2p − 1|.
+    #[arg(long)]
+    pub(crate) soft: bool,
+    /// With soft targets: pixels whose certainty |2p − 1| is below this get no loss.
+    #[arg(long, default_value_t = 0.0)]
+    pub(crate) min_certainty: f32,
+    /// How photos are mapped onto the square input: `letterbox` keeps the aspect ratio (padding
+    /// is not trained on; the exported manifest letterboxes too), `stretch` resizes.
+    #[arg(long, value_enum, default_value = "letterbox")]
+    pub(crate) fit: FitArg,
     /// Validation photos (for per-epoch IoU and early stopping).
     #[arg(long, requires = "val_masks")]
     pub(crate) val_images: Option<PathBuf>,
@@ -127,6 +155,9 @@ impl TrainArgs {
         Self {
             images,
             masks,
+            soft: false,
+            min_certainty: 0.0,
+            fit: FitArg::Letterbox,
             val_images: None,
             val_masks: None,
             list: None,
@@ -168,8 +199,12 @@ fn check_writable(dir: &Path) -> Result<()> {
 
 /// Runs `freespace train`.
 pub fn run(a: TrainArgs) -> Result<()> {
-    if a.size == 0 || a.size % 32 != 0 {
+    if a.size == 0 || (a.arch == Arch::SegformerB0 && a.size % 32 != 0) {
         bail!("--size must be a positive multiple of 32 (got {})", a.size);
+    }
+    if a.arch == Arch::FrozenHead {
+        // The features model must serve --size before any photo is read.
+        frozen_head::check(&a.models.dir().join(&a.features), a.size)?;
     }
     if a.batch == 0 || a.epochs == 0 {
         bail!("--batch and --epochs must be at least 1");
@@ -196,16 +231,36 @@ pub fn run(a: TrainArgs) -> Result<()> {
         // candle's CPU pool reads RAYON_NUM_THREADS when first used (nothing has run yet).
         std::env::set_var("RAYON_NUM_THREADS", t.max(1).to_string());
     }
-    let pairs =
-        data::pair(&a.images, &a.masks, a.list.as_deref().map(read_stem_list).transpose()?.as_deref()).context("training data")?;
+    let pairs = data::pair(
+        &a.images,
+        &a.masks,
+        a.list
+            .as_deref()
+            .map(read_stem_list)
+            .transpose()?
+            .as_deref(),
+    )
+    .context("training data")?;
     let val_pairs = match (&a.val_images, &a.val_masks) {
-        (Some(i), Some(m)) => {
-            data::pair(i, m, a.val_list.as_deref().map(read_stem_list).transpose()?.as_deref()).context("validation data")?
-        }
+        (Some(i), Some(m)) => data::pair(
+            i,
+            m,
+            a.val_list
+                .as_deref()
+                .map(read_stem_list)
+                .transpose()?
+                .as_deref(),
+        )
+        .context("validation data")?,
         _ => Vec::new(),
     };
-    let train = data::load(&pairs).context("training data")?;
-    let val = data::load(&val_pairs).context("validation data")?;
+    let kind = if a.soft {
+        TargetKind::Probabilities
+    } else {
+        TargetKind::Masks
+    };
+    let train = data::load(&pairs, kind).context("training data")?;
+    let val = data::load(&val_pairs, kind).context("validation data")?;
     eprintln!(
         "{} training pairs, {} validation pairs",
         train.len(),
@@ -237,15 +292,23 @@ pub fn run(a: TrainArgs) -> Result<()> {
             val: &val,
             size: a.size,
             aug: Augment::TRAIN,
+            fit: a.fit.into(),
         };
-        run_training(&task, &p, &train_config(&a, &ckpt, "segformer-b0"), a.resume)?;
+        run_training(
+            &task,
+            &p,
+            &train_config(&a, &ckpt, "segformer-b0"),
+            a.resume,
+        )?;
     }
     trainer::load_weights(&p, &ckpt.join("best.safetensors"))
         .context("loading the best checkpoint")?;
     let model = export_segformer(&cfg, &p.to_host()?, a.size)?;
     let file = save_onnx(&model, &a.out)?;
     let file = file.as_str();
-    let manifest = segformer_manifest(file, a.size).save(&out_dir)?;
+    let mut manifest = segformer_manifest(file, a.size);
+    manifest.input.fit = manifest_fit(a.fit.into());
+    let manifest = manifest.save(&out_dir)?;
     println!("wrote {} and {}", a.out.display(), manifest.display());
     if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
         predict_dir(&out_dir, images, out, a.threads.unwrap_or(0))?;
@@ -255,8 +318,14 @@ pub fn run(a: TrainArgs) -> Result<()> {
 
 /// Writes an exported model and returns its file name (for the manifest's `file`).
 fn save_onnx(model: &OnnxModel, out: &Path) -> Result<String> {
-    model.save(out).with_context(|| format!("writing {}", out.display()))?;
-    Ok(out.file_name().and_then(|f| f.to_str()).unwrap_or("model.onnx").to_string())
+    model
+        .save(out)
+        .with_context(|| format!("writing {}", out.display()))?;
+    Ok(out
+        .file_name()
+        .and_then(|f| f.to_str())
+        .unwrap_or("model.onnx")
+        .to_string())
 }
 
 fn train_config(a: &TrainArgs, ckpt: &Path, arch: &str) -> TrainConfig {
@@ -271,6 +340,7 @@ fn train_config(a: &TrainArgs, ckpt: &Path, arch: &str) -> TrainConfig {
         checkpoint_dir: ckpt.to_path_buf(),
         arch: arch.into(),
         stop_after: a.stop_after,
+        min_certainty: a.min_certainty,
     }
 }
 
@@ -318,70 +388,14 @@ fn run_training(
     }
     match s.best {
         // Without a validation set the trainer ranks epochs by (negated) training loss.
-        Some((_, e)) if task.val_len() == 0 => eprintln!("best epoch {} (lowest training loss; no validation set)", e + 1),
+        Some((_, e)) if task.val_len() == 0 => eprintln!(
+            "best epoch {} (lowest training loss; no validation set)",
+            e + 1
+        ),
         Some((b, e)) => eprintln!("best epoch {} (val IoU {b:.4})", e + 1),
         None => {}
     }
     Ok(())
-}
-
-/// A features model folder opened for feature caching: session, manifest, ONNX path.
-struct Backbone {
-    session: ort::session::Session,
-    manifest: Manifest,
-    onnx: PathBuf,
-}
-
-impl Backbone {
-    fn open(dir: &Path, threads: usize) -> Result<Self> {
-        let manifest =
-            Manifest::load(dir).with_context(|| format!("features model {}", dir.display()))?;
-        let spec = manifest
-            .features
-            .as_ref()
-            .with_context(|| format!("{} is not a features model", dir.display()))?;
-        if spec.kind != FeatureKind::CnnMap {
-            bail!("--arch frozen-head needs a cnn_map features model (feat maps [1,C,h,w]); {} has {:?}", dir.display(), spec.kind);
-        }
-        let onnx = manifest.model_file(dir);
-        freespace_labeller::runtime::init().context("ONNX Runtime (run scripts/setup.sh)")?;
-        let session = freespace_labeller::runtime::session_from_file(
-            &onnx,
-            &freespace_labeller::runtime::SessionConfig::with_threads(threads),
-        )?;
-        Ok(Self {
-            session,
-            manifest,
-            onnx,
-        })
-    }
-    /// Feature maps (finest first) of a CHW [0,1] RGB view.
-    fn features(
-        &mut self,
-        chw: &[f32],
-        size: usize,
-    ) -> Result<Vec<freespace_train::candle_core::Tensor>> {
-        let x = normalize_unit_chw(chw, &self.manifest.input);
-        let t = ort::value::Tensor::from_array(([1usize, 3, size, size], x.into_boxed_slice()))?;
-        let name = self.manifest.input.name.clone();
-        let outs = self.session.run(ort::inputs![name.as_str() => t])?;
-        let mut feats = Vec::new();
-        for o in self.manifest.output_names() {
-            let (shape, data) = outs[o.as_str()]
-                .try_extract_tensor::<f32>()
-                .with_context(|| format!("feature output {o}"))?;
-            let dims: Vec<usize> = shape.iter().map(|&d| d.max(0) as usize).collect();
-            if dims.len() != 4 {
-                bail!("feature output {o} has shape {dims:?}, expected [1,C,h,w]");
-            }
-            feats.push(freespace_train::candle_core::Tensor::from_vec(
-                data.to_vec(),
-                dims,
-                &freespace_train::candle_core::Device::Cpu,
-            )?);
-        }
-        Ok(feats)
-    }
 }
 
 fn run_frozen_head(
@@ -391,102 +405,48 @@ fn run_frozen_head(
     out_dir: &Path,
     ckpt: &Path,
 ) -> Result<()> {
-    let dir = a.models.dir().join(&a.features);
-    let mut bb = Backbone::open(&dir, a.threads.unwrap_or(0))?;
-    let t = std::time::Instant::now();
-    let mut rng = freespace_train::rng::Rng::stream(a.seed, 0xFEA7);
-    let views = a.views.max(1);
-    let mut train_v = Vec::with_capacity(train.len());
-    for s in train {
-        let mut vs = Vec::with_capacity(views);
-        for v in 0..views {
-            let aug = match v {
-                0 => Augment::NONE,
-                1 => Augment {
-                    flip: false,
-                    ..Augment::NONE
-                },
-                _ => Augment::TRAIN,
-            };
-            let (mut img, mut mask) = data::view(s, a.size, aug, &mut rng);
-            if v == 1 {
-                flip_chw(&mut img, 3, a.size);
-                flip_chw_u8(&mut mask, a.size);
-            }
-            vs.push(CachedView {
-                feats: bb.features(&img, a.size)?,
-                mask,
-            });
-        }
-        train_v.push(vs);
-    }
-    let mut val_v = Vec::with_capacity(val.len());
-    for s in val {
-        let (img, mask) = data::view(s, a.size, Augment::NONE, &mut rng);
-        val_v.push(CachedView {
-            feats: bb.features(&img, a.size)?,
-            mask,
-        });
-    }
-    let n_views = train_v.len() * views + val_v.len();
+    let cfg = FrozenHeadConfig {
+        features_dir: a.models.dir().join(&a.features),
+        size: a.size,
+        views: a.views,
+        head_dim: a.head_dim,
+        seed: a.seed,
+        threads: a.threads.unwrap_or(0),
+        fit: a.fit.into(),
+    };
+    let prepared = frozen_head::prepare(&cfg, train, val)?;
     eprintln!(
         "cached {} feature views in {:.1} s ({:.1} ms each)",
-        n_views,
-        t.elapsed().as_secs_f64(),
-        t.elapsed().as_secs_f64() * 1e3 / n_views.max(1) as f64
+        prepared.views_cached,
+        prepared.cache_s,
+        prepared.cache_s * 1e3 / prepared.views_cached.max(1) as f64
     );
-    let first = train_v
-        .first()
-        .and_then(|v| v.first())
-        .context("no training views")?;
-    let chans: Vec<usize> = first
-        .feats
+    let shapes: Vec<String> = prepared
+        .feature_shapes
         .iter()
-        .map(|f| f.dim(1))
-        .collect::<Result<_, _>>()?;
-    let shapes: Vec<String> = first
-        .feats
-        .iter()
-        .map(|f| format!("{:?}", f.dims()))
+        .map(|d| format!("{d:?}"))
         .collect();
     eprintln!("features {}: {}", a.features, shapes.join(" "));
-    let p = head::init_head(&chans, a.head_dim, a.seed)?;
-    eprintln!("frozen head: {} trainable parameters", p.count_trainable());
-    let stride = a.size / first.feats[0].dim(2)?.max(1);
-    let task = FrozenHeadTask {
-        train: train_v,
-        val: val_v,
-        size: a.size,
-    };
+    eprintln!(
+        "frozen head: {} trainable parameters",
+        prepared.params.count_trainable()
+    );
     if !a.export_only {
-        run_training(&task, &p, &train_config(a, ckpt, "frozen-head"), a.resume)?;
+        run_training(
+            &prepared.task,
+            &prepared.params,
+            &train_config(a, ckpt, "frozen-head"),
+            a.resume,
+        )?;
     }
-    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
+    trainer::load_weights(&prepared.params, &ckpt.join("best.safetensors"))
         .context("loading the best checkpoint")?;
-    let model = export_frozen_head(&bb.onnx, &bb.manifest, &p.to_host()?, a.size)?;
-    let file = save_onnx(&model, &a.out)?;
-    let file = file.as_str();
-    let stride = u32::try_from(stride).context("feature stride")?;
-    let manifest = frozen_head_manifest(&bb.manifest, &a.features, &bb.onnx, file, a.size, stride).save(out_dir)?;
+    let manifest = frozen_head::export(&prepared, &a.features, &a.out)?;
     println!("wrote {} and {}", a.out.display(), manifest.display());
     if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
         predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
     }
     Ok(())
-}
-
-fn flip_chw(x: &mut [f32], c: usize, size: usize) {
-    for k in 0..c {
-        for y in 0..size {
-            x[(k * size + y) * size..(k * size + y + 1) * size].reverse();
-        }
-    }
-}
-
-fn flip_chw_u8(x: &mut [u8], size: usize) {
-    for y in 0..size {
-        x[y * size..(y + 1) * size].reverse();
-    }
 }
 
 /// Segments every photo in `images` with the model folder `model_dir` (through the server's
@@ -534,10 +494,15 @@ mod tests {
     #[test]
     fn new_has_the_command_line_defaults() {
         let cmd = TrainArgs::augment_args(clap::Command::new("train").no_binary_name(true));
-        let m = cmd.try_get_matches_from(["--images", "i", "--masks", "m", "--out", "o.onnx"]).unwrap();
+        let m = cmd
+            .try_get_matches_from(["--images", "i", "--masks", "m", "--out", "o.onnx"])
+            .unwrap();
         let mut parsed = TrainArgs::from_arg_matches(&m).unwrap();
         // `--models` also reads FREESPACE_MODELS, which a test run may set.
         parsed.models = ModelsDir::default();
-        assert_eq!(parsed, TrainArgs::new("i".into(), "m".into(), "o.onnx".into()));
+        assert_eq!(
+            parsed,
+            TrainArgs::new("i".into(), "m".into(), "o.onnx".into())
+        );
     }
 }

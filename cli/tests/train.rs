@@ -1,0 +1,258 @@
+//! `freespace train` end to end on generated data: the features model's input policy is checked
+//! before any photo is read; a frozen head trains on soft (16-bit probability) targets with
+//! letterboxed views and exports a letterboxing segmenter folder that `SegmenterModel` serves.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use freespace_core::scene::{render, SceneKind, SceneParams};
+use freespace_labeller::models::manifest::{presets, Fit, SizePolicy};
+use freespace_labeller::models::Manifest;
+use freespace_onnx::fixtures;
+
+fn freespace(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_freespace"))
+        .args(args)
+        .output()
+        .expect("run freespace")
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+fn s(p: &Path) -> String {
+    p.display().to_string()
+}
+
+/// A fixture CNN (`feat_s8`, `feat_s16`: block means of the image) as a features folder with
+/// the given input size policy.
+fn features_folder(dir: &Path, size: SizePolicy) {
+    std::fs::create_dir_all(dir).expect("mkdir");
+    fixtures::cnn("image", &["feat_s8", "feat_s16"], 8, 6)
+        .save(&dir.join("model.onnx"))
+        .expect("save");
+    let mut m = presets::efficientnet_lite0();
+    m.input.size = size;
+    if let Some(f) = m.features.as_mut() {
+        f.outputs = vec!["feat_s8".into(), "feat_s16".into()];
+    }
+    m.save(dir).expect("manifest");
+}
+
+/// Procedural 160×120 scenes: photos, and their free-space masks as 16-bit probabilities
+/// (0.9 on free ground, 0.1 elsewhere, so every pixel has certainty 0.8) or 0/255 masks.
+fn scenes(dir: &Path, n: u64) {
+    for sub in ["images", "probs", "masks"] {
+        std::fs::create_dir_all(dir.join(sub)).expect("mkdir");
+    }
+    for i in 0..n {
+        let sc = render(&SceneParams {
+            seed: i,
+            width: 160,
+            height: 120,
+            kind: if i % 2 == 0 {
+                SceneKind::Corridor
+            } else {
+                SceneKind::Room
+            },
+            ..SceneParams::default()
+        });
+        let (w, h) = (sc.rgb.width() as u32, sc.rgb.height() as u32);
+        image::RgbImage::from_raw(w, h, sc.rgb.as_raw().to_vec())
+            .expect("rgb")
+            .save(dir.join(format!("images/s{i}.png")))
+            .expect("save");
+        let free = sc.free.as_slice();
+        let p16: Vec<u16> = free.iter().map(|&f| if f { 58982 } else { 6554 }).collect();
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w, h, p16)
+            .expect("p16")
+            .save(dir.join(format!("probs/s{i}.png")))
+            .expect("save");
+        let m8: Vec<u8> = free.iter().map(|&f| if f { 255 } else { 0 }).collect();
+        image::GrayImage::from_raw(w, h, m8)
+            .expect("m8")
+            .save(dir.join(format!("masks/s{i}.png")))
+            .expect("save");
+    }
+}
+
+#[test]
+fn a_features_model_that_cannot_serve_the_size_is_refused_before_any_photo_is_read() {
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    features_folder(
+        &models.join("fixed513"),
+        SizePolicy::Fixed {
+            width: 513,
+            height: 513,
+        },
+    );
+    // The photo folders do not even exist: the policy check comes first.
+    let o = freespace(&[
+        "train",
+        "--arch",
+        "frozen-head",
+        "--features",
+        "fixed513",
+        "--models",
+        &s(&models),
+        "--images",
+        &s(&t.path().join("nope")),
+        "--masks",
+        &s(&t.path().join("nope")),
+        "--out",
+        &s(&t.path().join("out/model.onnx")),
+        "--size",
+        "224",
+    ]);
+    let e = text(&o);
+    assert!(!o.status.success());
+    assert!(
+        e.contains("cannot serve --size 224")
+            && e.contains("fixed at 513×513")
+            && e.contains("use --size 513"),
+        "{e}"
+    );
+    features_folder(
+        &models.join("m32"),
+        SizePolicy::MultipleOf {
+            multiple: 32,
+            long_side: 640,
+        },
+    );
+    let o = freespace(&[
+        "train",
+        "--arch",
+        "frozen-head",
+        "--features",
+        "m32",
+        "--models",
+        &s(&models),
+        "--images",
+        &s(&t.path().join("nope")),
+        "--masks",
+        &s(&t.path().join("nope")),
+        "--out",
+        &s(&t.path().join("out/model.onnx")),
+        "--size",
+        "100",
+    ]);
+    let e = text(&o);
+    assert!(
+        e.contains("multiples of 32") && e.contains("use --size 96 or 128"),
+        "{e}"
+    );
+}
+
+#[test]
+fn frozen_head_trains_on_soft_targets_with_letterbox_and_serves() {
+    if !freespace_labeller::runtime::available_or_skip(
+        "frozen_head_trains_on_soft_targets_with_letterbox_and_serves",
+    ) {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    features_folder(
+        &models.join("cnn"),
+        SizePolicy::MultipleOf {
+            multiple: 32,
+            long_side: 640,
+        },
+    );
+    scenes(t.path(), 6);
+    let out = t.path().join("seg/model.onnx");
+    let train = |masks: &str, soft: bool| {
+        let mut args = vec![
+            "train".to_string(),
+            "--arch".into(),
+            "frozen-head".into(),
+            "--features".into(),
+            "cnn".into(),
+            "--models".into(),
+            s(&models),
+            "--images".into(),
+            s(&t.path().join("images")),
+            "--masks".into(),
+            s(&t.path().join(masks)),
+            "--out".into(),
+            s(&out),
+            "--size".into(),
+            "64".into(),
+            "--epochs".into(),
+            "3".into(),
+            "--batch".into(),
+            "3".into(),
+            "--views".into(),
+            "2".into(),
+            "--head-dim".into(),
+            "16".into(),
+            "--threads".into(),
+            "1".into(),
+            "--seed".into(),
+            "5".into(),
+        ];
+        if soft {
+            args.push("--soft".into());
+        }
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        freespace(&refs)
+    };
+    // 8-bit masks are not probability PNGs.
+    let o = train("masks", true);
+    assert!(!o.status.success());
+    let e = text(&o);
+    assert!(
+        e.contains("not a 16-bit greyscale probability PNG")
+            && e.contains("freespace label --probabilities"),
+        "{e}"
+    );
+    let o = train("probs", true);
+    assert!(o.status.success(), "{}", text(&o));
+    let m = Manifest::load(out.parent().expect("dir")).expect("manifest");
+    assert_eq!(m.input.fit, Fit::Letterbox);
+    assert_eq!(
+        m.input.size,
+        SizePolicy::Fixed {
+            width: 64,
+            height: 64
+        }
+    );
+    // The folder serves: a 160×120 photo comes back as a 160×120 probability map.
+    let sc = freespace_labeller::runtime::SessionConfig::with_threads(1);
+    let mut seg = freespace_labeller::models::SegmenterModel::open(out.parent().expect("dir"), &sc)
+        .expect("open");
+    let photo = render(&SceneParams {
+        seed: 99,
+        width: 160,
+        height: 120,
+        ..SceneParams::default()
+    })
+    .rgb;
+    let p = seg.predict(&photo).expect("predict");
+    assert_eq!((p.width, p.height), (160, 120));
+    assert!(p.probability.iter().all(|v| (0.0..=1.0).contains(v)));
+    // Same seed, same losses: the run is deterministic.
+    let log = |o: &Output| {
+        String::from_utf8_lossy(&o.stderr)
+            .lines()
+            .filter(|l| l.starts_with("epoch"))
+            .map(str::to_string)
+            .collect::<Vec<_>>()
+    };
+    let a = log(&o);
+    std::fs::remove_dir_all(out.parent().expect("dir")).expect("rm");
+    let b = log(&train("probs", true));
+    let strip = |v: &[String]| {
+        v.iter()
+            .map(|l| l.split(" (").next().unwrap_or_default().to_string())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(strip(&a), strip(&b));
+    assert_eq!(a.len(), 3, "{a:?}");
+}
