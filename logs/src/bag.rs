@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{LogError, Result};
 use crate::msgs::Encoding;
-use crate::source::{TopicInfo, Visitor};
+use crate::source::{ConnectionSchema, TopicInfo, Visitor};
 
 /// File magic of a v2.0 bag.
 pub const MAGIC: &[u8] = b"#ROSBAG V2.0\n";
@@ -125,11 +125,22 @@ impl<'a> Fields<'a> {
 fn parse_connection(
     header: &Fields<'_>,
     data: &[u8],
-) -> std::result::Result<(u32, TopicInfo), String> {
+) -> std::result::Result<(u32, TopicInfo, ConnectionSchema), String> {
     let id = header.u32("conn")?;
     let topic = header.string("topic")?;
     let inner = Fields::parse(data).map_err(|e| format!("connection data: {e}"))?;
     let msg_type = inner.string("type")?;
+    let mut metadata = std::collections::BTreeMap::new();
+    if inner.get("latching") == Some(b"1") {
+        metadata.insert("latching".to_string(), "1".to_string());
+    }
+    let schema = ConnectionSchema {
+        name: msg_type.clone(),
+        encoding: "ros1msg".into(),
+        data: inner.get("message_definition").unwrap_or_default().to_vec(),
+        message_encoding: "ros1".into(),
+        metadata,
+    };
     Ok((
         id,
         TopicInfo {
@@ -138,6 +149,7 @@ fn parse_connection(
             encoding: Encoding::Ros1,
             count: None,
         },
+        schema,
     ))
 }
 
@@ -315,14 +327,18 @@ pub(crate) fn read_index(path: &Path) -> Result<Option<Vec<TopicInfo>>> {
     let Some(conns) = index_connections(&mut f, &h)? else {
         return Ok(None);
     };
+    let conns = conns
+        .into_iter()
+        .map(|(id, (info, _))| (id, info))
+        .collect();
     Ok(Some(crate::source::Collect { conns }.into_topics()))
 }
 
+/// Connections by id: topic (with its message count) and definition.
+type Connections = std::collections::BTreeMap<u32, (TopicInfo, ConnectionSchema)>;
+
 /// Reads the index section's connection records with chunk-info counts.
-fn index_connections(
-    f: &mut BagFile,
-    h: &BagHeader,
-) -> Result<Option<std::collections::BTreeMap<u32, TopicInfo>>> {
+fn index_connections(f: &mut BagFile, h: &BagHeader) -> Result<Option<Connections>> {
     if h.index_pos < 13 || h.index_pos >= f.len {
         return Ok(None);
     }
@@ -338,17 +354,17 @@ fn index_connections(
         f.read_exact(&mut data, "index record data", rec.start)?;
         match op {
             OP_CONNECTION => {
-                let (id, mut info) = parse_connection(&fields, &data)
+                let (id, mut info, schema) = parse_connection(&fields, &data)
                     .map_err(|e| f.corrupt(rec.start, "connection record", e))?;
                 info.count = Some(0);
-                conns.insert(id, info);
+                conns.insert(id, (info, schema));
             }
             OP_CHUNK_INFO => {
                 // data: count × (u32 conn, u32 msg_count)
                 for pair in data.chunks_exact(8) {
                     let id = u32::from_le_bytes([pair[0], pair[1], pair[2], pair[3]]);
                     let n = u32::from_le_bytes([pair[4], pair[5], pair[6], pair[7]]) as u64;
-                    if let Some(c) = conns.get_mut(&id) {
+                    if let Some((c, _)) = conns.get_mut(&id) {
                         let c: &mut TopicInfo = c;
                         c.count = Some(c.count.unwrap_or(0) + n);
                     }
@@ -371,14 +387,13 @@ pub(crate) fn stream(path: &Path, v: &mut dyn Visitor) -> Result<()> {
     // Connections from the index, if any; a broken index is not fatal
     // (connection records inside chunks are used instead).
     if let Ok(Some(conns)) = index_connections(&mut f, &h) {
-        for (id, info) in &conns {
-            v.connection(
-                *id,
-                &TopicInfo {
-                    count: None,
-                    ..info.clone()
-                },
-            );
+        for (id, (info, schema)) in &conns {
+            let info = TopicInfo {
+                count: None,
+                ..info.clone()
+            };
+            v.connection(*id, &info);
+            v.schema(*id, &info, schema);
         }
     }
     f.seek(data_start)?;
@@ -441,9 +456,10 @@ pub(crate) fn stream(path: &Path, v: &mut dyn Visitor) -> Result<()> {
             OP_CONNECTION => {
                 let mut data = vec![0u8; rec.data_len as usize];
                 f.read_exact(&mut data, "connection record", rec.start)?;
-                let (id, info) = parse_connection(&fields, &data)
+                let (id, info, schema) = parse_connection(&fields, &data)
                     .map_err(|e| f.corrupt(rec.start, "connection record", e))?;
                 v.connection(id, &info);
+                v.schema(id, &info, &schema);
             }
             OP_MSG_DATA => {
                 let mut data = vec![0u8; rec.data_len as usize];
@@ -519,8 +535,9 @@ fn walk_chunk(f: &BagFile, chunk_start: u64, body: &[u8], v: &mut dyn Visitor) -
                 v.message(id, t, data)?;
             }
             OP_CONNECTION => {
-                let (id, info) = parse_connection(&fields, data).map_err(err)?;
+                let (id, info, schema) = parse_connection(&fields, data).map_err(err)?;
                 v.connection(id, &info);
+                v.schema(id, &info, &schema);
             }
             other => {
                 return Err(err(format!(

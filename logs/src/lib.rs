@@ -25,9 +25,11 @@ pub mod bag;
 #[cfg(feature = "cli")]
 pub mod cli;
 pub mod error;
+pub mod mcap_out;
 pub mod mcap_src;
 pub mod msgs;
 pub mod output;
+pub mod ros1cdr;
 pub mod rules;
 pub mod scan;
 pub mod source;
@@ -40,5 +42,5 @@ pub use scan::{
     scan, FileReport, FrameRecord, FrameSink, Label, NullSink, Progress, Report, Summary,
     UsedTopics,
 };
-pub use source::{list_topics, Format, TopicInfo, TopicListing};
+pub use source::{list_topics, ConnectionSchema, Format, TopicInfo, TopicListing};
 pub use topics::{describe_topics, suggest_topics, Role, TopicSuggestion};

@@ -13,7 +13,7 @@ use mcap::sans_io::{SummaryReadEvent, SummaryReader};
 
 use crate::error::{LogError, Result};
 use crate::msgs::Encoding;
-use crate::source::{TopicInfo, Visitor};
+use crate::source::{ConnectionSchema, TopicInfo, Visitor};
 
 /// MCAP magic: `0x89 "MCAP0" \r\n`.
 pub const MAGIC: &[u8] = b"\x89MCAP0\r\n";
@@ -66,7 +66,7 @@ pub(crate) fn stream(path: &Path, v: &mut dyn Visitor) -> Result<()> {
         .with_validate_chunk_crcs(true)
         .with_record_length_limit(512 << 20);
     let mut reader = LinearReader::new_with_options(opts);
-    let mut schemas: std::collections::HashMap<u16, String> = Default::default();
+    let mut schemas: std::collections::HashMap<u16, (String, String, Vec<u8>)> = Default::default();
     let mut fed: u64 = 0;
     let mut last_progress: u64 = 0;
     while let Some(event) = reader.next_event() {
@@ -92,18 +92,29 @@ pub(crate) fn stream(path: &Path, v: &mut dyn Visitor) -> Result<()> {
             LinearReadEvent::Record { data, opcode } => {
                 let rec = mcap::parse_record(opcode, data).map_err(|e| map_err(path, fed, e))?;
                 match rec {
-                    Record::Schema { header, .. } => {
-                        schemas.insert(header.id, header.name);
+                    Record::Schema { header, data } => {
+                        schemas
+                            .insert(header.id, (header.name, header.encoding, data.into_owned()));
                     }
                     Record::Channel(ch) => {
-                        let msg_type = schemas.get(&ch.schema_id).cloned().unwrap_or_default();
-                        v.connection(
+                        let (name, schema_encoding, schema_data) =
+                            schemas.get(&ch.schema_id).cloned().unwrap_or_default();
+                        let info = TopicInfo {
+                            topic: ch.topic,
+                            msg_type: name.clone(),
+                            encoding: encoding(&ch.message_encoding),
+                            count: None,
+                        };
+                        v.connection(ch.id as u32, &info);
+                        v.schema(
                             ch.id as u32,
-                            &TopicInfo {
-                                topic: ch.topic,
-                                msg_type,
-                                encoding: encoding(&ch.message_encoding),
-                                count: None,
+                            &info,
+                            &ConnectionSchema {
+                                name,
+                                encoding: schema_encoding,
+                                data: schema_data,
+                                message_encoding: ch.message_encoding,
+                                metadata: ch.metadata,
                             },
                         );
                     }

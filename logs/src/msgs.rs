@@ -408,6 +408,8 @@ pub struct RawImage<'a> {
     pub width: u32,
     /// Pixel encoding (`rgb8`, `bgr8`, `mono8`, ...).
     pub encoding: String,
+    /// Whether multi-byte pixel values are big-endian (depth images).
+    pub is_bigendian: u8,
     /// Bytes per row (may include padding).
     pub step: u32,
     /// Pixel data.
@@ -421,7 +423,7 @@ pub fn image(data: &[u8], enc: Encoding) -> DecodeResult<RawImage<'_>> {
     let height = c.u32()?;
     let width = c.u32()?;
     let encoding = c.string()?;
-    let _is_bigendian = c.u8()?;
+    let is_bigendian = c.u8()?;
     let step = c.u32()?;
     let data = c.bytes()?;
     Ok(RawImage {
@@ -429,6 +431,7 @@ pub fn image(data: &[u8], enc: Encoding) -> DecodeResult<RawImage<'_>> {
         height,
         width,
         encoding,
+        is_bigendian,
         step,
         data,
     })
@@ -455,6 +458,35 @@ pub fn compressed_image(data: &[u8], enc: Encoding) -> DecodeResult<CompressedIm
         stamp,
         format,
         data,
+    })
+}
+
+/// A `std_msgs/Header` as written: the two stamp words and the frame id (ROS 1's `seq` is
+/// dropped). ROS 1 writes the seconds as `uint32`, ROS 2 as `int32`: the bits are kept, as a
+/// byte-level ROS 1 → ROS 2 conversion does.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct HeaderFields {
+    /// Seconds word.
+    pub sec: u32,
+    /// Nanoseconds.
+    pub nanosec: u32,
+    /// Coordinate frame.
+    pub frame_id: String,
+}
+
+/// Reads the `std_msgs/Header` that starts a message.
+pub fn header_fields(data: &[u8], enc: Encoding) -> DecodeResult<HeaderFields> {
+    let mut c = Cursor::new(data, enc)?;
+    if !c.cdr {
+        let _seq = c.u32()?;
+    }
+    let sec = c.u32()?;
+    let nanosec = c.u32()?;
+    let frame_id = c.string()?;
+    Ok(HeaderFields {
+        sec,
+        nanosec,
+        frame_id,
     })
 }
 

@@ -31,12 +31,30 @@ pub struct TopicInfo {
     pub count: Option<u64>,
 }
 
+/// How a connection's messages are described, as the log stores it: what a copy into another
+/// log needs (the MCAP schema and channel, or the ROS 1 connection's definition).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ConnectionSchema {
+    /// Schema name (`sensor_msgs/msg/Image`; ROS 1: the connection type `sensor_msgs/Image`).
+    pub name: String,
+    /// Schema encoding (`ros2msg`, `ros2idl`, `ros1msg`, ...; empty: no schema).
+    pub encoding: String,
+    /// Schema text (ROS 1: the connection's `message_definition`).
+    pub data: Vec<u8>,
+    /// Message encoding as written (`cdr`, `ros1`, ...).
+    pub message_encoding: String,
+    /// Channel metadata (rosbag2: `offered_qos_profiles`; ROS 1: `latching` when set).
+    pub metadata: std::collections::BTreeMap<String, String>,
+}
+
 /// Receives what a reader streams out of a log, in file order.
 pub trait Visitor {
     /// A connection/channel became known. `id` is reader-specific and is the
     /// one later passed to [`Visitor::message`]. May be called again for an
     /// id already seen (same content).
     fn connection(&mut self, id: u32, info: &TopicInfo);
+    /// The schema of connection `id`, right after each [`Visitor::connection`] call.
+    fn schema(&mut self, _id: u32, _info: &TopicInfo, _schema: &ConnectionSchema) {}
     /// A message on connection `id`, logged at `log_time_ns`.
     fn message(&mut self, id: u32, log_time_ns: u64, data: &[u8]) -> Result<()>;
     /// `bytes` of the file have been consumed so far.
