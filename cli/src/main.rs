@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{eval, label, models, onnx, positives, self_train, serve, train};
+use cmd::{annotate, eval, label, models, onnx, positives, self_train, serve, train};
 
 #[derive(Parser)]
 #[command(
@@ -28,6 +28,10 @@ enum Command {
     /// Pick traversable training frames out of robot logs (ROS 1 .bag, ROS 2 .mcap) with the
     /// paper's rules; without topic flags, list the topics and suggest which to use.
     Positives(positives::PositivesArgs),
+    /// Run the ROS 2 node's per-frame processing over robot logs (ROS 1 .bag, ROS 2 .mcap) and
+    /// write one ROS 2 MCAP with the original topics plus /freespace/mask, /probability,
+    /// /label_info (see ros2/README.md).
+    Annotate(annotate::AnnotateArgs),
     /// Train a segmenter (SegFormer-B0) on photos and free-space masks; export ONNX + manifest.
     Train(train::TrainArgs),
     /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
@@ -60,6 +64,15 @@ fn main() -> Result<()> {
         }
         Command::Eval(a) => eval::eval(a),
         Command::Positives(a) => positives::run(a),
+        // Errors are one line (the file, what is there, the fix); exit 2 as `positives`.
+        Command::Annotate(a) => match annotate::run(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => std::process::exit(1),
+            Err(e) => {
+                eprintln!("error: {e:#}");
+                std::process::exit(2);
+            }
+        },
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),

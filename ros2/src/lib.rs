@@ -6,11 +6,13 @@
 
 #![deny(missing_docs)]
 
+pub mod annotate;
 pub mod cli;
 pub mod convert;
 pub mod msg;
 pub mod names;
 pub mod node;
 pub mod params;
+pub mod process;
 pub mod slot;
 pub mod stats;

@@ -18,10 +18,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context as _, Result};
 use freespace_core::image::{DepthMap, Mask, RgbImage};
-use freespace_labeller::label::Labeller;
-use freespace_labeller::models::{self, SegmenterModel};
-use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
-use freespace_labeller::runtime::SessionConfig;
+use freespace_labeller::models;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token, Waker};
 use ros2_client::dds::rustdds::DomainParticipantBuilder;
 use ros2_client::qos::{Durability, History, WhenFull};
@@ -30,7 +27,8 @@ use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, P
 use crate::convert::{self, InputError};
 use crate::msg::{self, CompressedImage, Header, Image, LabelInfo};
 use crate::names::{Remap, Resolver};
-use crate::params::{Method, Params, NODE_NAME};
+use crate::params::{Params, NODE_NAME};
+use crate::process::{output_images, Engine, Labelled, OutputImages};
 use crate::slot::LatestSlot;
 use crate::stats::{Snapshot, Stats};
 
@@ -104,36 +102,7 @@ impl NodeConfig {
     }
 }
 
-/// The policy request the parameters make: the same fields, defaults and rules as
-/// `freespace label` (so the node's masks equal the CLI's for the mode).
-pub fn label_request(p: &Params) -> Result<LabelRequest> {
-    let mode = match &p.mode {
-        Some(m) => Some(m.parse().map_err(|e| anyhow!("mode '{m}': {e}"))?),
-        None => None,
-    };
-    let params = match &p.pipeline_params {
-        Some(f) => Some(
-            serde_json::from_str(&std::fs::read_to_string(f).with_context(|| format!("reading {}", f.display()))?)
-                .with_context(|| format!("{} is not valid JSON", f.display()))?,
-        ),
-        None => None,
-    };
-    Ok(LabelRequest {
-        mode,
-        k: p.k,
-        superpixels: p.superpixels,
-        params,
-        sensor_depth: p.depth_topic.is_some(),
-        depth: ModelChoice::from_arg(p.depth_model.as_deref()),
-        semantic_prior: ModelChoice::from_arg(p.semantic_prior.as_deref()),
-        features: ModelChoice::from_arg(p.features.as_deref()),
-        work_long_side: Some(p.work_size),
-        flip: Some(!p.no_flip),
-        threads: p.threads,
-        concurrent_models: p.workers <= 1,
-    })
-}
-
+pub use crate::process::label_request;
 
 /// One frame for a worker.
 struct Frame {
@@ -151,54 +120,6 @@ struct Output {
     probability: Option<Vec<f32>>,
     rgb: Option<RgbImage>,
     received: Instant,
-}
-
-enum Engine {
-    Auto(Box<Labeller>),
-    Model(Box<SegmenterModel>),
-}
-
-impl Engine {
-    fn load(config: &NodeConfig, log: &dyn Fn(String)) -> Result<Engine> {
-        let models_dir = config.models_dir();
-        match config.params.method {
-            Method::Auto => {
-                let resolved = labeller_config(&models_dir, &label_request(&config.params)?)?;
-                if let Some(w) = &resolved.warning {
-                    log(format!("warning: {w}"));
-                }
-                for n in &resolved.notes {
-                    log(format!("note: {n}"));
-                }
-                let l = Labeller::from_models_dir(&models_dir, resolved.config)
-                    .with_context(|| format!("loading the models from {} (run scripts/setup.sh, or pass --models DIR)", models_dir.display()))?;
-                Ok(Engine::Auto(Box::new(l)))
-            }
-            Method::Model => {
-                let dir = match &config.params.segmenter {
-                    Some(d) if d.is_dir() => d.clone(),
-                    Some(d) if models_dir.join(d).is_dir() => models_dir.join(d),
-                    Some(d) => bail!("segmenter folder {} not found (nor in {})", d.display(), models_dir.display()),
-                    None => freespace_labeller::policy::find_segmenter(&models_dir).ok_or_else(|| {
-                        anyhow!("method model needs a segmenter-role model and {} has none; use method auto, or pass --segmenter DIR", models_dir.display())
-                    })?,
-                };
-                let s = SegmenterModel::open(&dir, &SessionConfig::with_threads(config.params.threads))
-                    .with_context(|| format!("loading the segmenter {}", dir.display()))?;
-                Ok(Engine::Model(Box::new(s)))
-            }
-        }
-    }
-
-    fn run(&mut self, f: &Frame) -> Result<(Mask, Option<Vec<f32>>)> {
-        match self {
-            Engine::Auto(l) => Ok((l.label(&f.rgb, f.depth.as_ref())?.mask, None)),
-            Engine::Model(s) => {
-                let seg = s.predict(&f.rgb)?;
-                Ok((seg.argmax, Some(seg.probability)))
-            }
-        }
-    }
 }
 
 /// A node started by [`start`].
@@ -293,16 +214,8 @@ struct Pubs {
 
 impl Pubs {
     fn publish(&self, out: Output, stats: &Stats) {
-        let (w, h) = (out.mask.width(), out.mask.height());
-        let mask = convert::mask_msg(&out.header, &out.mask);
-        let prob = match &out.probability {
-            Some(p) if p.len() == w * h => convert::probability_msg(&out.header, w, h, p),
-            _ => convert::mono8(&out.header, w, h, out.mask.as_slice().iter().map(|&f| if f { 255 } else { 0 }).collect()),
-        };
-        let overlay = match (&self.overlay, &out.rgb) {
-            (Some(_), Some(rgb)) => Some(convert::overlay_msg(&out.header, rgb, &out.mask)),
-            _ => None,
-        };
+        let rgb = if self.overlay.is_some() { out.rgb.as_ref() } else { None };
+        let OutputImages { mask, probability: prob, overlay } = output_images(&out.header, &out.mask, out.probability.as_deref(), rgb);
         if self.mask.publish(mask).is_err() {
             stats.warn("publish_failed");
         } else {
@@ -395,7 +308,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         let keep_rgb = p.overlay;
         handles.push(std::thread::Builder::new().name(format!("freespace-ros2-worker-{i}")).spawn(move || {
             let quiet = |_: String| {};
-            let mut engine = match Engine::load(&cfg, if i == 0 { &log } else { &quiet }) {
+            let mut engine = match Engine::load(&cfg.params, if i == 0 { &log } else { &quiet }) {
                 Ok(e) => {
                     let _ = load_tx.send(Ok(()));
                     e
@@ -406,9 +319,9 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                 }
             };
             while let Some(f) = slot.take() {
-                let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f)));
+                let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f.rgb, f.depth.as_ref())));
                 match res {
-                    Ok(Ok((mask, probability))) => {
+                    Ok(Ok(Labelled { mask, probability })) => {
                         Stats::inc(&stats.processed);
                         let out = Output { header: f.header, mask, probability, rgb: keep_rgb.then_some(f.rgb), received: f.received };
                         if out_tx.send(out).is_err() {
