@@ -58,6 +58,11 @@ pub struct PositivesArgs {
     /// Time-alignment tolerance between topics, s.
     #[arg(long, default_value_t = 0.1)]
     tolerance: f64,
+    /// Obstacle rule: `window` = no laser reading within --min-range in any scan of the window
+    /// (the paper's statement; scans must cover the window), `frame` = in the scan at the
+    /// frame's time only.
+    #[arg(long, value_enum, default_value = "window")]
+    laser_window: crate::LaserWindow,
     /// Label only: write the manifests, no images.
     #[arg(long)]
     dry_run: bool,
@@ -92,6 +97,7 @@ pub fn run(args: PositivesArgs) -> Result<ExitCode, crate::LogError> {
         wheel_joints: args.wheel_joints.clone(),
         track_width: args.track_width,
         tolerance: args.tolerance,
+        laser_window: args.laser_window,
         ..PositivesConfig::default()
     };
     let show = !args.quiet && std::io::stderr().is_terminal();

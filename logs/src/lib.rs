@@ -37,7 +37,7 @@ pub mod topics;
 
 pub use error::LogError;
 pub use output::{extract_positives, manifest_csv, summary_text, write_manifest, DirSink};
-pub use rules::{parse_sector, Decision, Direction, PositivesConfig, Rule};
+pub use rules::{parse_sector, Decision, Direction, LaserWindow, PositivesConfig, Rule};
 pub use scan::{
     scan, FileReport, FrameRecord, FrameSink, Label, NullSink, Progress, Report, Summary,
     UsedTopics,

@@ -12,9 +12,22 @@
 //!    backwards); forwards and turning (wheels of opposite sign) are fine;
 //! 4. **laser sync** — a laser scan is stamped within `tolerance` of `t`
 //!    (the nearest one is used: approximate-time matching with the image as
-//!    pivot, as `message_filters::ApproximateTime` with `max_interval`);
-//! 5. **obstacle** — that scan's minimum valid range in the frontal sector
-//!    is at least `min_range` (a sector with no valid return is clear).
+//!    pivot, as `message_filters::ApproximateTime` with `max_interval`); with
+//!    [`LaserWindow::Window`], scans cover the whole window as the wheels must
+//!    (ends within `tolerance`, no gap over `2 × tolerance`, which puts a scan
+//!    within `tolerance` of every instant, `t` included);
+//! 5. **obstacle** — the frontal sector's minimum valid range is at least
+//!    `min_range` (a sector with no valid return is clear): in every scan of
+//!    the window ([`LaserWindow::Window`], the default), or in the scan matched
+//!    to the frame ([`LaserWindow::Frame`]).
+//!
+//! The paper states its three conditions (speed, direction, nothing within
+//! 1.2 m) over the 2.5 s window, so `window` is the default: an obstacle that
+//! comes within 1.2 m during the next 1.25 s is, at the frame's time, about
+//! 1.2 + 1.25 × 1 m ≈ 2.5 m ahead — in the picture, on the floor that a
+//! positive frame claims is drivable. `frame` (the laser at the frame's time
+//! only) is the looser reading, kept for comparison and for lasers that drop
+//! scans.
 //!
 //! Otherwise the frame is unlabelled and the first failing rule, in the
 //! order above, is recorded.
@@ -63,6 +76,21 @@ pub struct PositivesConfig {
     /// A frame is decided at the latest once the log time has moved this many
     /// seconds past it, even if a topic went silent.
     pub max_lag: f64,
+    /// Where the obstacle rule looks: every scan of the window (default, the paper's
+    /// statement) or the scan matched to the frame.
+    pub laser_window: LaserWindow,
+}
+
+/// Which laser scans the obstacle rule checks (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum LaserWindow {
+    /// Only the scan nearest the frame's stamp (within the tolerance).
+    Frame,
+    /// Every scan of the window `[t - window/2, t + window/2]`, which must cover it.
+    #[default]
+    Window,
 }
 
 impl Default for PositivesConfig {
@@ -81,6 +109,7 @@ impl Default for PositivesConfig {
             tolerance: 0.1,
             reorder_slack: 0.5,
             max_lag: 5.0,
+            laser_window: LaserWindow::Window,
         }
     }
 }
@@ -249,7 +278,8 @@ pub struct Decision {
     pub positive: bool,
     /// Slowest wheel speed over the window, m/s (`None`: no wheel sample in it).
     pub min_wheel_speed: Option<f64>,
-    /// Frontal minimum of the matched scan, m (`None`: no scan matched, or nothing seen).
+    /// Frontal minimum, m, of the matched scan (`frame`) or of the window's scans (`window`)
+    /// (`None`: no scan, or nothing seen).
     pub min_front_range: Option<f32>,
     /// Stamp of the matched laser scan, ns.
     pub laser_stamp: Option<i64>,
@@ -336,6 +366,7 @@ pub(crate) struct RuleEngine {
     speed: f64,
     min_range: f64,
     pub(crate) sector_rad: (f64, f64),
+    laser_window: LaserWindow,
 }
 
 impl RuleEngine {
@@ -349,6 +380,7 @@ impl RuleEngine {
             speed: cfg.speed,
             min_range: cfg.min_range,
             sector_rad: (cfg.sector_deg.0.to_radians(), cfg.sector_deg.1.to_radians()),
+            laser_window: cfg.laser_window,
         }
     }
 
@@ -359,10 +391,14 @@ impl RuleEngine {
             .wheels
             .max_stamp()
             .is_some_and(|m| m > t + self.half + self.tol + self.slack);
+        let reach = match self.laser_window {
+            LaserWindow::Frame => 0,
+            LaserWindow::Window => self.half,
+        };
         let l = self
             .lasers
             .max_stamp()
-            .is_some_and(|m| m > t + self.tol + self.slack);
+            .is_some_and(|m| m > t + reach + self.tol + self.slack);
         w && l
     }
 
@@ -389,10 +425,35 @@ impl RuleEngine {
             dir = Some(dir.map_or(w.direction, |d| d.max(w.direction)));
         }
         let laser = self.lasers.nearest(t, self.tol);
+        // (synced, frontal minimum): the matched scan's, or over the window's scans.
+        let (laser_ok, min_front) = match self.laser_window {
+            LaserWindow::Frame => (laser.is_some(), laser.and_then(|(_, l)| l.min_range)),
+            LaserWindow::Window => {
+                let (mut first, mut last, mut gap) = (None, None, 0i64);
+                let mut min: Option<f32> = None;
+                for (s, l) in self.lasers.range(lo, hi) {
+                    if let Some(p) = last {
+                        gap = gap.max(s - p);
+                    }
+                    first.get_or_insert(*s);
+                    last = Some(*s);
+                    if let Some(r) = l.min_range {
+                        min = Some(min.map_or(r, |m| m.min(r)));
+                    }
+                }
+                let covered = match (first, last) {
+                    (Some(f), Some(l)) => {
+                        f - lo <= self.tol && hi - l <= self.tol && gap <= 2 * self.tol
+                    }
+                    _ => false,
+                };
+                (covered, min)
+            }
+        };
         let mut d = Decision {
             positive: false,
             min_wheel_speed: min_speed,
-            min_front_range: laser.and_then(|(_, l)| l.min_range),
+            min_front_range: min_front,
             laser_stamp: laser.map(|(s, _)| s),
             direction: dir,
             failed: None,
@@ -409,12 +470,9 @@ impl RuleEngine {
             Some(Rule::Speed)
         } else if dir == Some(Direction::Reverse) || dir == Some(Direction::Stopped) {
             Some(Rule::Reversing)
-        } else if laser.is_none() {
+        } else if !laser_ok {
             Some(Rule::LaserSync)
-        } else if laser
-            .and_then(|(_, l)| l.min_range)
-            .is_some_and(|r| (r as f64) < self.min_range)
-        {
+        } else if min_front.is_some_and(|r| (r as f64) < self.min_range) {
             Some(Rule::Obstacle)
         } else {
             None
@@ -479,7 +537,11 @@ mod tests {
 
     #[test]
     fn laser_nearest_within_tolerance() {
-        let mut e = engine();
+        // The frame reading: one scan near t decides.
+        let mut e = RuleEngine::new(&PositivesConfig {
+            laser_window: LaserWindow::Frame,
+            ..PositivesConfig::default()
+        });
         drive(&mut e, 0.0, 10.0, &[1.5, 1.5]);
         e.lasers = Series::default();
         e.lasers.insert(
@@ -491,6 +553,49 @@ mod tests {
         );
         assert_eq!(e.decide(5 * S).failed, Some(Rule::Obstacle));
         assert_eq!(e.decide(6 * S).failed, Some(Rule::LaserSync));
+    }
+
+    #[test]
+    fn window_mode_sees_obstacles_and_gaps_around_the_frame() {
+        let frame = PositivesConfig {
+            laser_window: LaserWindow::Frame,
+            ..PositivesConfig::default()
+        };
+        let mut e = engine();
+        let mut f = RuleEngine::new(&frame);
+        for eng in [&mut e, &mut f] {
+            drive(eng, 0.0, 10.0, &[1.5, 1.5]);
+            // Something at 0.9 m one second after t = 5 s.
+            eng.lasers.insert(
+                6 * S,
+                LaserSample {
+                    stamp: 6 * S,
+                    min_range: Some(0.9),
+                },
+            );
+        }
+        assert_eq!(e.decide(5 * S).failed, Some(Rule::Obstacle));
+        assert!(f.decide(5 * S).positive);
+        assert_eq!(e.decide(5 * S).min_front_range, Some(0.9));
+        // A 0.5 s hole in the scans before t: window fails laser_sync, frame does not care.
+        let mut e = engine();
+        let mut f = RuleEngine::new(&frame);
+        for eng in [&mut e, &mut f] {
+            drive(eng, 0.0, 10.0, &[1.5, 1.5]);
+            let kept: Vec<(i64, LaserSample)> = eng
+                .lasers
+                .items
+                .iter()
+                .copied()
+                .filter(|(s, _)| *s < 4 * S || *s > 4 * S + S / 2)
+                .collect();
+            eng.lasers = Series::default();
+            for (s, l) in kept {
+                eng.lasers.insert(s, l);
+            }
+        }
+        assert_eq!(e.decide(5 * S).failed, Some(Rule::LaserSync));
+        assert!(f.decide(5 * S).positive);
     }
 
     #[test]

@@ -131,15 +131,19 @@ fn exact_drive_positives_follow_segments() {
         .map(|f| (f.stamp_ns - 1_700_000_000_000_000_000) as f64 / 1e9)
         .collect();
     let inside = |a: f64, b: f64| pos.iter().filter(|&&t| t >= a && t <= b).count();
-    assert_eq!(inside(0.0, 10.0), 76); // 1.15 ..= 8.65
+    // 1.25 ..= 8.65 (1.15 too with --laser-window frame: the first scan is at 0.015 s, so the
+    // default window reading lacks laser coverage of 1.15 s's window).
+    assert_eq!(inside(0.0, 10.0), 75);
     assert_eq!(inside(10.0, 14.0), 0); // stop
     assert_eq!(inside(14.0, 24.0), 75); // 15.25 ..= 22.65
     assert_eq!(inside(24.0, 28.0), 0); // reverse
     assert_eq!(inside(38.0, 44.0), 60); // turning in place counts
     assert_eq!(inside(32.9, 34.9), 0); // obstacle in the sector
     assert_eq!(inside(46.0, 50.0), 0); // slow stretch, then the log ends
-    assert_eq!(pos.len(), 294);
-    assert_eq!(pos.first().copied(), Some(1.15));
+                                       // 294 with --laser-window frame: the window reading also drops the 24 frames within 1.25 s
+                                       // of the obstacle (laser_window_modes_differ_only_near_the_obstacle) and 1.15 s.
+    assert_eq!(pos.len(), 269);
+    assert_eq!(pos.first().copied(), Some(1.25));
 }
 
 #[test]
@@ -409,6 +413,8 @@ fn cli_lists_extracts_and_reports_errors() {
         ])
         .args(["--wheel-joints", "left_wheel,right_wheel", "--out"])
         .arg(out.path())
+        // The frame reading of the obstacle rule (the default `window` gives 271).
+        .args(["--laser-window", "frame"])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -485,4 +491,65 @@ mod fuzz {
             let _ = list_topics(t.path());
         }
     }
+}
+
+#[test]
+fn laser_window_modes_differ_only_near_the_obstacle() {
+    // `window` (default) checks every scan of the 2.5 s window, `frame` only the scan at the
+    // frame: on the jitter-free drive the obstacle is in the sector over 32.5-35 s, so window
+    // mode also rejects the frames within 1.25 s of it, and nothing else changes.
+    let dir = need_fixtures!();
+    let window = run(&dir.join("drive_exact.bag"), &joint_cfg());
+    let frame = run(
+        &dir.join("drive_exact.bag"),
+        &PositivesConfig {
+            laser_window: freespace_logs::LaserWindow::Frame,
+            ..joint_cfg()
+        },
+    );
+    assert_eq!(window.frames.len(), frame.frames.len());
+    let mut differ = Vec::new();
+    for (w, f) in window.frames.iter().zip(&frame.frames) {
+        if w.decision.failed != f.decision.failed {
+            let t = (w.stamp_ns - 1_700_000_000_000_000_000) as f64 / 1e9;
+            assert_eq!(
+                f.label,
+                Label::Positive,
+                "frame mode at {t}: {:?}",
+                f.decision
+            );
+            if t < 1.2 {
+                // The first scan is at 0.015 s: the window of 1.15 s is not covered.
+                assert_eq!(w.decision.failed.map(|r| r.as_str()), Some("laser_sync"));
+                continue;
+            }
+            assert_eq!(
+                w.decision.failed.map(|r| r.as_str()),
+                Some("obstacle"),
+                "at {t}"
+            );
+            differ.push(t);
+        }
+    }
+    // Where the frame reading sees the obstacle: the window reading adds up to 1.25 s (+ the
+    // tolerance) on either side, nothing elsewhere.
+    let obstacle: Vec<f64> = frame
+        .frames
+        .iter()
+        .filter(|f| f.decision.failed.map(|r| r.as_str()) == Some("obstacle"))
+        .map(|f| (f.stamp_ns - 1_700_000_000_000_000_000) as f64 / 1e9)
+        .collect();
+    let (a, b) = (obstacle[0], obstacle[obstacle.len() - 1]);
+    assert!(
+        differ.len() >= 20,
+        "only {} frames differ: {differ:?}",
+        differ.len()
+    );
+    assert!(
+        differ
+            .iter()
+            .all(|&t| (a - 1.35..a).contains(&t) || (b..b + 1.35).contains(&t)),
+        "{a}..{b}: {differ:?}"
+    );
+    assert!(differ.iter().any(|&t| t < a) && differ.iter().any(|&t| t > b));
 }

@@ -1,0 +1,168 @@
+//! `freespace annotate` end to end on logs written by the independent `rosbags` library
+//! (logs/fixtures/annotate_logs.py): procedural scene frames from core's renderer on
+//! /camera/color/image_raw among laser, wheel, odometry, tf, rosout and empty topics, as a ROS 1
+//! bag and a ROS 2 MCAP. The annotated MCAP is read back with rosbags (every message decoded with
+//! its ros2msg schema), its masks must equal `freespace label`'s on the same frames byte for
+//! byte, each output must carry its image's header and log time, and every input topic must be
+//! there message for message (ROS 2: the same bytes; ROS 1: rosbags' own ROS 1 → CDR
+//! conversion). Skipped with a `SKIP` line when rosbags cannot be imported.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use freespace_core::scene::{render, SceneParams};
+use serde_json::{json, Value};
+
+const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../logs/fixtures/annotate_logs.py");
+const IMAGE: &str = "/camera/color/image_raw";
+const INPUT_TOPICS: [&str; 8] = [IMAGE, "/camera/depth/image_raw", "/scan", "/joint_states", "/odom", "/tf", "/rosout", "/heartbeat"];
+
+fn freespace(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_freespace")).args(args).env("RUST_BACKTRACE", "0").output().expect("run freespace")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+/// Runs the helper script; `false` (after a SKIP line) when rosbags is missing.
+fn python(args: &[&str]) -> bool {
+    match Command::new("python3").arg(SCRIPT).args(args).output() {
+        Ok(o) if o.status.success() => true,
+        Ok(o) if o.status.code() == Some(3) => {
+            eprintln!("SKIP annotate: {}", String::from_utf8_lossy(&o.stderr).trim());
+            false
+        }
+        Ok(o) => panic!("annotate_logs.py {args:?} failed: {}", String::from_utf8_lossy(&o.stderr)),
+        Err(e) => {
+            eprintln!("SKIP annotate: python3 cannot be run ({e})");
+            false
+        }
+    }
+}
+
+/// The installed models when there are some, else an empty folder (the RGB-only labeller):
+/// the byte-equality check holds either way.
+fn models_dir(tmp: &Path) -> PathBuf {
+    let installed = freespace_labeller::models::default_models_dir();
+    if installed.read_dir().is_ok_and(|mut d| d.next().is_some()) {
+        installed
+    } else {
+        let empty = tmp.join("no-models");
+        std::fs::create_dir_all(&empty).unwrap();
+        empty
+    }
+}
+
+/// Renders the frames, writes them as raw files (for rosbags) and PNGs (for `label`), and the
+/// two logs; `None` when rosbags is missing.
+fn logs(tmp: &Path) -> Option<(PathBuf, PathBuf)> {
+    let (w, h) = (320, 240);
+    let png_dir = tmp.join("frames");
+    std::fs::create_dir_all(&png_dir).unwrap();
+    let mut frames = Vec::new();
+    for i in 0..3u64 {
+        let scene = render(&SceneParams { width: w, height: h, seed: 40 + i, ..Default::default() });
+        let raw = tmp.join(format!("frame{i}.rgb"));
+        std::fs::write(&raw, scene.rgb.as_raw()).unwrap();
+        image::RgbImage::from_raw(w as u32, h as u32, scene.rgb.as_raw().to_vec()).unwrap().save(png_dir.join(format!("frame{i}.png"))).unwrap();
+        frames.push(json!({"file": raw, "width": w, "height": h, "sec": 1_700_000_000 + i, "nanosec": 125_000_000 + i, "frame_id": format!("camera_{i}")}));
+    }
+    let plan = tmp.join("plan.json");
+    std::fs::write(&plan, serde_json::to_vec(&json!({ "frames": frames })).unwrap()).unwrap();
+    let dir = tmp.join("logs");
+    if !python(&["write", plan.to_str().unwrap(), dir.to_str().unwrap()]) {
+        return None;
+    }
+    Some((dir.join("drive.bag"), dir.join("drive.mcap")))
+}
+
+/// `freespace label`'s masks of the frames as class ids (its PNGs are 0/255).
+fn label_masks(tmp: &Path, models: &Path) -> Vec<Vec<u8>> {
+    let out = tmp.join("label");
+    let o = freespace(&["label", tmp.join("frames").to_str().unwrap(), "--out", out.to_str().unwrap(), "--models", models.to_str().unwrap()]);
+    assert!(o.status.success(), "freespace label: {}", text(&o));
+    (0..3).map(|i| image::open(out.join(format!("frame{i}.png"))).unwrap().into_luma8().into_raw().iter().map(|&v| (v > 127) as u8).collect()).collect()
+}
+
+fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path) {
+    let rb = tmp.join(format!("readback-{}", log.extension().unwrap().to_string_lossy()));
+    assert!(python(&["read", log.to_str().unwrap(), annotated.to_str().unwrap(), rb.to_str().unwrap()]));
+    let r: Value = serde_json::from_slice(&std::fs::read(rb.join("result.json")).unwrap()).unwrap();
+    let name = log.display();
+    // The input topics, message for message.
+    for t in INPUT_TOPICS {
+        let c = &r["copied"][t];
+        assert!(c["input"].as_u64().unwrap() > 0, "{name}: {t} {c}");
+        assert_eq!(c["output"], c["input"], "{name}: {t} {c}");
+        assert_eq!(c["identical"], c["input"], "{name}: {t} differs from the input: {c}");
+    }
+    for (t, ty) in [("/freespace/mask", "sensor_msgs/msg/Image"), ("/freespace/probability", "sensor_msgs/msg/Image"), ("/freespace/label_info", "vision_msgs/msg/LabelInfo")] {
+        assert_eq!(r["topics"][t]["type"], ty, "{name}: {}", r["topics"]);
+    }
+    assert_eq!(r["topics"]["/rosout"]["type"], if log.extension().unwrap() == "bag" { "rosgraph_msgs/msg/Log" } else { "rcl_interfaces/msg/Log" });
+    // Masks: the image's header and log time, `label`'s pixels.
+    let (masks, images, probs) = (r["masks"].as_array().unwrap(), r["images"].as_array().unwrap(), r["probabilities"].as_array().unwrap());
+    assert_eq!((masks.len(), images.len(), probs.len()), (3, 3, 3), "{name}");
+    for (i, ((m, img), p)) in masks.iter().zip(images).zip(probs).enumerate() {
+        for k in ["sec", "nanosec", "frame_id", "log_time"] {
+            assert_eq!(m[k], img[k], "{name} frame {i}: mask {k}");
+            assert_eq!(p[k], img[k], "{name} frame {i}: probability {k}");
+        }
+        assert_eq!(m["frame_id"], format!("camera_{i}"));
+        assert_eq!((m["encoding"].as_str(), m["width"].as_u64(), m["height"].as_u64(), m["step"].as_u64()), (Some("mono8"), Some(320), Some(240), Some(320)));
+        let got = std::fs::read(m["file"].as_str().unwrap()).unwrap();
+        let diff = got.iter().zip(&want[i]).filter(|(a, b)| a != b).count();
+        assert!(got == want[i], "{name} frame {i}: the annotated mask differs from freespace label's ({diff} of {} pixels)", want[i].len());
+        let free = got.iter().filter(|&&v| v == 1).count();
+        assert!(free > 0 && free < got.len(), "{name} frame {i}: a degenerate mask ({free} free) proves little");
+        let prob = std::fs::read(p["file"].as_str().unwrap()).unwrap();
+        assert!(prob.iter().zip(&got).all(|(&p, &c)| p == c * 255), "{name} frame {i}: probability is not the binary mask × 255");
+    }
+    let info = r["label_info"].as_array().unwrap();
+    assert_eq!(info.len(), 1, "{name}");
+    assert_eq!(info[0]["class_map"], json!([[0, "not_free"], [1, "free"]]));
+    assert_eq!(info[0]["threshold"].as_f64(), Some(0.5));
+    assert_eq!(info[0]["log_time"], images[0]["log_time"]);
+}
+
+#[test]
+fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some((bag, mcap)) = logs(tmp.path()) else { return };
+    let models = models_dir(tmp.path());
+    eprintln!("models: {}", models.display());
+    let want = label_masks(tmp.path(), &models);
+    for (log, jobs) in [(&bag, "2"), (&mcap, "1")] {
+        let out = tmp.path().join(format!("annotated-{}.mcap", log.extension().unwrap().to_string_lossy()));
+        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", models.to_str().unwrap(), "--jobs", jobs]);
+        assert!(o.status.success(), "freespace annotate {}: {}", log.display(), text(&o));
+        assert!(text(&o).contains("3 frames annotated of 3"), "{}", text(&o));
+        check(log, &out, &want, tmp.path());
+    }
+}
+
+#[test]
+fn a_missing_or_ambiguous_image_topic_is_a_one_line_error() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some((bag, mcap)) = logs(tmp.path()) else { return };
+    let out = tmp.path().join("out.mcap");
+    for log in [&bag, &mcap] {
+        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", "/camera/rgb/image_raw"]);
+        assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(lines.len(), 1, "not one line: {err}");
+        let l = lines[0];
+        for want in [&log.display().to_string(), "/camera/rgb/image_raw", IMAGE, "/scan", "--image-topic"] {
+            assert!(l.contains(want), "{want:?} missing from: {l}");
+        }
+        // Two image topics and no flag: which ones, and the fix.
+        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains(IMAGE) && err.contains("/camera/depth/image_raw") && err.contains("--image-topic"), "{err}");
+        assert!(!out.exists(), "an output was written for a failed run");
+    }
+}
