@@ -166,3 +166,42 @@ fn a_missing_or_ambiguous_image_topic_is_a_one_line_error() {
         assert!(!out.exists(), "an output was written for a failed run");
     }
 }
+
+#[test]
+fn unusable_depth_and_truncated_logs_are_reported_not_fatal() {
+    let tmp = tempfile::tempdir().unwrap();
+    let Some((bag, mcap)) = logs(tmp.path()) else { return };
+    // The RGB-only labeller: fast, and enough for these paths.
+    let models = tmp.path().join("no-models");
+    std::fs::create_dir_all(&models).unwrap();
+    let (m, out) = (models.to_str().unwrap(), tmp.path().join("out.mcap"));
+    // The depth topic holds 2x2 frames: each is rejected (counted), so no image finds a depth.
+    let o = freespace(&["annotate", bag.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--depth-topic", "/camera/depth/image_raw", "--models", m]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("0 frames annotated of 3") && t.contains("3 without depth") && t.contains("bad_size"), "{t}");
+    // A bag written by rosbags keeps its connection records in the index at the end: cut, it
+    // has no topics left, which the error says.
+    let bytes = std::fs::read(&bag).unwrap();
+    let cut = tmp.path().join("cut.bag");
+    std::fs::write(&cut, &bytes[..bytes.len() * 3 / 4]).unwrap();
+    let o = freespace(&["annotate", cut.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", m]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("cut.bag") && t.contains("listing stopped early") && t.contains("truncated"), "{t}");
+    // An MCAP cut at 3/4 (rosbags writes channels into the chunks): the frames before the break
+    // are annotated, exit code 1.
+    let bytes = std::fs::read(&mcap).unwrap();
+    let cut = tmp.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 3 / 4]).unwrap();
+    let o = freespace(&["annotate", cut.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", m]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("corrupt") && t.contains("cut.mcap"), "{t}");
+    assert!(!t.contains("0 frames annotated"), "nothing annotated before the break: {t}");
+    // The output is a finished MCAP (summary written) with the masks of those frames.
+    let listing = freespace_logs::list_topics(&out).unwrap();
+    assert!(listing.error.is_none(), "{:?}", listing.error);
+    let masks = listing.topics.iter().find(|t| t.topic == "/freespace/mask").and_then(|t| t.count);
+    assert!(masks.is_some_and(|n| n >= 1), "{:?}", listing.topics);
+}

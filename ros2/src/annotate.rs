@@ -187,8 +187,13 @@ fn is_image(t: &TopicInfo) -> bool {
 }
 
 /// The image topic of a log (see [`AnnotateConfig::image_topic`]); the depth topic is checked.
-fn resolve(path: &Path, topics: &[TopicInfo], want: Option<&str>, depth: Option<&str>) -> Result<String, AnnotateError> {
+fn resolve(path: &Path, topics: &[TopicInfo], want: Option<&str>, depth: Option<&str>, broken: Option<&LogError>) -> Result<String, AnnotateError> {
     let images: Vec<TopicInfo> = topics.iter().filter(|t| is_image(t)).cloned().collect();
+    // A log without index that broke early may list fewer topics than it holds: say so.
+    let describe = |t: &[TopicInfo]| match broken {
+        Some(e) => format!("{} (listing stopped early: {e})", describe(t)),
+        None => describe(t),
+    };
     if let Some(d) = depth {
         if !topics.iter().any(|t| t.topic == d && MsgKind::from_type(&t.msg_type) == Some(MsgKind::Image)) {
             return Err(AnnotateError::DepthTopic { path: path.into(), topic: d.into(), images: describe(&images) });
@@ -302,7 +307,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
             return Err(AnnotateError::OutIsInput(cfg.out.clone()));
         }
         let listing = source::list_topics(path)?;
-        let image = resolve(path, &listing.topics, cfg.image_topic.as_deref(), p.depth_topic.as_deref())?;
+        let image = resolve(path, &listing.topics, cfg.image_topic.as_deref(), p.depth_topic.as_deref(), listing.error.as_ref())?;
         plans.push((path.clone(), image));
     }
     let names = NodeConfig { params: p.clone(), remaps: Vec::new(), domain_id: 0, networks: Vec::new() }.topics();
@@ -339,24 +344,17 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                         Err(_) => return,
                     };
                     let Ok(job) = job else { return };
-                    let res = catch_unwind(AssertUnwindSafe(|| engine.run(&job.rgb, job.depth.as_ref())));
-                    let out = match res {
-                        Ok(Ok(l)) => {
-                            let imgs = output_images(&job.header, &l.mask, l.probability.as_deref(), overlay.then_some(&job.rgb));
-                            let mut v = Vec::with_capacity(3);
-                            let enc = (|| -> Result<(), String> {
-                                v.push((Out::Mask, to_cdr(&imgs.mask)?));
-                                v.push((Out::Probability, to_cdr(&imgs.probability)?));
-                                if let Some(o) = &imgs.overlay {
-                                    v.push((Out::Overlay, to_cdr(o)?));
-                                }
-                                Ok(())
-                            })();
-                            enc.map(|_| v)
+                    // Labelling and encoding both inside: a panic costs one frame, not the worker.
+                    let res = catch_unwind(AssertUnwindSafe(|| -> Result<Vec<(Out, Vec<u8>)>, String> {
+                        let l = engine.run(&job.rgb, job.depth.as_ref()).map_err(|e| format!("{e:#}"))?;
+                        let imgs = output_images(&job.header, &l.mask, l.probability.as_deref(), overlay.then_some(&job.rgb));
+                        let mut v = vec![(Out::Mask, to_cdr(&imgs.mask)?), (Out::Probability, to_cdr(&imgs.probability)?)];
+                        if let Some(o) = &imgs.overlay {
+                            v.push((Out::Overlay, to_cdr(o)?));
                         }
-                        Ok(Err(e)) => Err(format!("{e:#}")),
-                        Err(_) => Err("the pipeline panicked".into()),
-                    };
+                        Ok(v)
+                    }));
+                    let out = res.unwrap_or_else(|_| Err("the pipeline panicked".into()));
                     if done_tx.send((job.seq, out)).is_err() {
                         return;
                     }
@@ -744,7 +742,8 @@ impl Visitor for Annotator<'_> {
 
     fn message(&mut self, id: u32, log_time: u64, data: &[u8]) -> freespace_logs::error::Result<()> {
         if self.failure.is_some() {
-            return Ok(());
+            // Stops the stream; the failure is reported by `annotate`.
+            return Err(LogError::Config("annotation stopped".into()));
         }
         match self.on_message(id, log_time, data) {
             Ok(()) => Ok(()),
