@@ -168,10 +168,7 @@ impl Ros1Type {
         let mut def = MsgDef::default();
         for raw in definition.lines() {
             if raw.starts_with("==") && raw.trim().chars().all(|c| c == '=') {
-                defs.insert(
-                    std::mem::replace(&mut current, String::new()),
-                    std::mem::take(&mut def),
-                );
+                defs.insert(std::mem::take(&mut current), std::mem::take(&mut def));
                 continue;
             }
             let line = strip_comment(raw);

@@ -767,3 +767,44 @@ impl Visitor for Annotator<'_> {
         });
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(topic: &str, ty: &str) -> TopicInfo {
+        TopicInfo { topic: topic.into(), msg_type: ty.into(), encoding: Encoding::Cdr, count: Some(1) }
+    }
+
+    #[test]
+    fn image_topic_resolution() {
+        let p = Path::new("drive.mcap");
+        let one = [t("/cam/image_raw", "sensor_msgs/msg/Image"), t("/scan", "sensor_msgs/msg/LaserScan")];
+        assert_eq!(resolve(p, &one, None, None, None).unwrap(), "/cam/image_raw");
+        let two = [t("/cam/image_raw", "sensor_msgs/msg/Image"), t("/depth", "sensor_msgs/msg/Image"), t("/scan", "sensor_msgs/msg/LaserScan")];
+        let e = resolve(p, &two, None, None, None).unwrap_err().to_string();
+        assert!(e.contains("/cam/image_raw") && e.contains("/depth") && e.contains("--image-topic"), "{e}");
+        // The depth topic is not a candidate.
+        assert_eq!(resolve(p, &two, None, Some("/depth"), None).unwrap(), "/cam/image_raw");
+        let e = resolve(p, &two, Some("/nope"), None, None).unwrap_err().to_string();
+        assert!(e.starts_with("drive.mcap: image topic \"/nope\"") && e.contains("/scan") && !e.contains('\n'), "{e}");
+        let e = resolve(p, &two, Some("/scan"), None, None).unwrap_err().to_string();
+        assert!(e.contains("LaserScan"), "{e}");
+        let e = resolve(p, &two, None, Some("/scan"), None).unwrap_err().to_string();
+        assert!(e.contains("depth topic"), "{e}");
+        assert!(matches!(resolve(p, &one[1..], None, None, None), Err(AnnotateError::NoImageTopic { .. })));
+    }
+
+    #[test]
+    fn output_schemas_name_their_dependencies() {
+        let s = schemas::label_info();
+        for dep in ["MSG: std_msgs/Header", "MSG: builtin_interfaces/Time", "MSG: vision_msgs/VisionClass"] {
+            assert!(s.contains(dep), "{s}");
+        }
+        // CDR of a Time-stamped header: encapsulation, sec, nanosec, string length with NUL.
+        let h = Header { stamp: Time { sec: 3, nanosec: 4 }, frame_id: "ab".into() };
+        let b = to_cdr(&h).unwrap();
+        assert_eq!(&b[..15], &[0, 1, 0, 0, 3, 0, 0, 0, 4, 0, 0, 0, 3, 0, 0]);
+        assert_eq!(&b[15..19], &[0, b'a', b'b', 0]);
+    }
+}
