@@ -256,3 +256,46 @@ fn frozen_head_trains_on_soft_targets_with_letterbox_and_serves() {
     assert_eq!(strip(&a), strip(&b));
     assert_eq!(a.len(), 3, "{a:?}");
 }
+
+#[test]
+fn segformer_ade_head_starts_from_an_ade20k_classifier() {
+    use freespace_train::params::save_safetensors;
+    use freespace_train::segformer::SegformerConfig;
+    let t = tempfile::tempdir().expect("tmp");
+    scenes(t.path(), 3);
+    // Generated stand-ins for the HF files: an ADE20K SegFormer (150 classes) and a 2-class one.
+    let ade = t.path().join("ade.safetensors");
+    let host = SegformerConfig::b0(150).init(1).and_then(|p| p.to_host()).expect("init");
+    save_safetensors(&ade, &host, Default::default()).expect("save");
+    let two = t.path().join("two.safetensors");
+    let host = SegformerConfig::b0(2).init(1).and_then(|p| p.to_host()).expect("init");
+    save_safetensors(&two, &host, Default::default()).expect("save");
+    let out = t.path().join("seg/model.onnx");
+    let run = |init: &Path| {
+        freespace(&[
+            "train", "--images", &s(&t.path().join("images")), "--masks", &s(&t.path().join("masks")),
+            "--out", &s(&out), "--size", "64", "--epochs", "1", "--batch", "3", "--threads", "1",
+            "--init", &s(init), "--ade-head",
+        ])
+    };
+    let o = run(&two);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("no 150-class ADE20K classifier"), "{}", text(&o));
+    let o = freespace(&["train", "--images", "i", "--masks", "m", "--out", "o.onnx", "--ade-head"]);
+    assert!(!o.status.success() && text(&o).contains("--init"), "{}", text(&o));
+    if !freespace_labeller::runtime::available_or_skip("segformer_ade_head_starts_from_an_ade20k_classifier") {
+        return;
+    }
+    let o = run(&ade);
+    assert!(o.status.success(), "{}", text(&o));
+    // The export keeps the 150-class classifier and outputs the two group logits.
+    let m = freespace_onnx::OnnxModel::load(&out).expect("load");
+    let outs = m.outputs();
+    assert_eq!(outs.len(), 1);
+    assert!(format!("{:?}", outs[0]).contains("logits"));
+    assert!(m.value_names().iter().any(|n| n == "ade_logits"));
+    let sc = freespace_labeller::runtime::SessionConfig::with_threads(1);
+    let mut seg = freespace_labeller::models::SegmenterModel::open(out.parent().expect("dir"), &sc).expect("open");
+    let photo = render(&SceneParams { seed: 7, width: 160, height: 120, ..SceneParams::default() }).rgb;
+    assert_eq!(seg.predict(&photo).expect("predict").probability.len(), 160 * 120);
+}

@@ -4,6 +4,12 @@
 //! 512², batch 1 and batch 8. Input preparation is outside the timed loop; each iteration is
 //! one `Session::run`.
 //!
+//! Group `segmenter_end_to_end`: an installed segmenter folder as `freespace serve` and
+//! `freespace predict` run it (`SegmenterModel::predict`: resize/letterbox, `Session::run`,
+//! soft-max, resampling to the image) on a 640×480 procedural frame — the per-frame cost of the
+//! deployed model. The folders are `FREESPACE_BENCH_SEGMENTERS` (comma-separated folder names in
+//! the models directory), default the policy's segmenter (`policy::find_segmenter`).
+//!
 //! Run: `cargo bench -p freespace-onnx --bench segmenter` (`FREESPACE_BENCH_THREADS=N` for
 //! ONNX Runtime intra-op threads, default 0 = one per core). Without ONNX Runtime it prints
 //! `SKIP …` and measures nothing.
@@ -64,5 +70,40 @@ fn segformer(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, segformer);
+fn end_to_end(c: &mut Criterion) {
+    if let Err(e) = runtime::init() {
+        eprintln!("SKIP segmenter_end_to_end: {e}");
+        return;
+    }
+    let models = freespace_labeller::models::default_models_dir();
+    let names: Vec<String> = match std::env::var("FREESPACE_BENCH_SEGMENTERS") {
+        Ok(v) => v.split(',').map(str::trim).filter(|s| !s.is_empty()).map(str::to_string).collect(),
+        Err(_) => freespace_labeller::policy::find_segmenter(&models)
+            .and_then(|d| d.file_name().and_then(|n| n.to_str()).map(str::to_string))
+            .into_iter()
+            .collect(),
+    };
+    if names.is_empty() {
+        eprintln!("SKIP segmenter_end_to_end: no segmenter in {} (scripts/setup.sh derives one)", models.display());
+        return;
+    }
+    let frame = freespace_core::scene::render(&freespace_core::scene::SceneParams::default()).rgb;
+    let mut g = c.benchmark_group("segmenter_end_to_end");
+    g.sample_size(20);
+    for name in names {
+        let mut m = match freespace_labeller::models::SegmenterModel::open(&models.join(&name), &SessionConfig::with_threads(threads())) {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!("SKIP segmenter_end_to_end/{name}: {e}");
+                continue;
+            }
+        };
+        g.bench_function(BenchmarkId::new(name, "640x480"), |b| {
+            b.iter(|| criterion::black_box(m.predict(&frame).expect("predict").probability.len()))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, segformer, end_to_end);
 criterion_main!(benches);

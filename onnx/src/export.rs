@@ -519,6 +519,27 @@ fn export_decoder(e: &mut Ex<'_>, feats: &[(String, usize, usize, usize)]) -> Re
     ))
 }
 
+/// Renames the classifier's output to `ade_logits` and makes `logits` the two group logits of
+/// [`freespace_train::ops::group_logits`]: `ReduceLogSumExp` over the gathered not-free and
+/// free classes.
+fn group_classifier(g: &mut GraphBuilder, free: &[usize], k: usize) {
+    for n in g.graph_mut().node.iter_mut() {
+        for o in n.output.iter_mut().filter(|o| *o == "logits") {
+            *o = "ade_logits".into();
+        }
+    }
+    let f: Vec<i64> = free.iter().filter(|&&c| c < k).map(|&c| c as i64).collect();
+    let o: Vec<i64> = (0..k as i64).filter(|c| !f.contains(c)).collect();
+    let axes = g.constant_i64(&[1], &[1]);
+    let mut lse = |idx: &[i64]| {
+        let i = g.constant_i64(&[idx.len() as i64], idx);
+        let x = g.op("Gather", &["ade_logits", &i], vec![("axis", Attr::Int(1))]);
+        g.op("ReduceLogSumExp", &[&x, &axes], vec![("keepdims", Attr::Int(1))])
+    };
+    let (lo, lf) = (lse(&o), lse(&f));
+    g.node("Concat", &[&lo, &lf], &["logits"], vec![("axis", Attr::Int(1))]);
+}
+
 /// Exports SegFormer weights (HF names) as an ONNX graph: input `pixel_values` `[N,3,S,S]`
 /// (ImageNet-normalised; `N` symbolic, [`BATCH_DIM`]), output `logits` `[N,K,S/4,S/4]`;
 /// opset 20 (for `Gelu`).
@@ -656,7 +677,10 @@ pub fn export_segformer(
         feats.push((x.clone(), c, hh, ww));
     }
     export_decoder(&mut e, &feats)?;
-    let k = cfg.num_labels as i64;
+    if !cfg.free_classes.is_empty() {
+        group_classifier(&mut e.g, &cfg.free_classes, cfg.num_labels);
+    }
+    let k = cfg.output_classes() as i64;
     let (oh, ow) = (feats[0].2 as i64, feats[0].3 as i64);
     e.g.output(
         "logits",
@@ -685,9 +709,12 @@ mod tests {
         ) {
             return;
         }
+        // The last one: a 6-class classifier grouped into free {1, 4} and not free.
+        let grouped = SegformerConfig { free_classes: vec![1, 4], ..SegformerConfig::tiny(6) };
         for (cfg, size) in [
             (SegformerConfig::tiny(2), 64usize),
             (SegformerConfig::b0(2), 64),
+            (grouped, 64),
         ] {
             let p = cfg.init(11).unwrap();
             // Non-trivial batch-norm statistics.

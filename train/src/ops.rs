@@ -25,6 +25,26 @@ pub fn log_softmax_dim1(x: &Tensor) -> Result<Tensor> {
     xs.broadcast_sub(&lse)
 }
 
+/// Two-class logits `[B,2,h,w]` (0 = not free, 1 = free) from `K`-class logits: the
+/// log-sum-exp over the `free` classes and over all others, so their 2-way soft-max equals the
+/// summed `K`-way soft-max probability of each group (how a pretrained segmenter's classifier
+/// starts as a free-space head with its own probabilities).
+pub fn group_logits(x: &Tensor, free: &[usize]) -> Result<Tensor> {
+    let k = x.dim(1)?;
+    let f: Vec<u32> = free.iter().filter(|&&c| c < k).map(|&c| c as u32).collect();
+    let o: Vec<u32> = (0..k as u32).filter(|c| !f.contains(c)).collect();
+    if f.is_empty() || o.is_empty() {
+        candle_core::bail!("group_logits: {} free of {k} classes leaves a group empty", f.len());
+    }
+    let lse = |idx: Vec<u32>| -> Result<Tensor> {
+        let n = idx.len();
+        let g = x.index_select(&Tensor::from_vec(idx, n, x.device())?, 1)?;
+        let m = g.max_keepdim(1)?.detach();
+        g.broadcast_sub(&m)?.exp()?.sum_keepdim(1)?.log()?.broadcast_add(&m)
+    };
+    Tensor::cat(&[&lse(o)?, &lse(f)?], 1)
+}
+
 /// Layer norm over the last dimension: `(x - mean) / sqrt(var + eps) * w + b` (biased variance,
 /// as PyTorch's `nn.LayerNorm`). The affine part is a matmul with `diag(w)` plus a rank-one
 /// bias matmul so that its backward is two GEMMs (candle's sum over leading dimensions, which a
@@ -251,6 +271,21 @@ mod tests {
         }
         check_grad(&[2, 3, 4], &|t| softmax_last(t));
         check_grad(&[2, 3, 2, 2], &|t| log_softmax_dim1(t));
+    }
+
+    #[test]
+    fn group_logits_give_the_group_probability_and_a_gradient() {
+        let dev = Device::Cpu;
+        let x = Tensor::from_vec(vec![0.5f32, -1.0, 2.0, 0.1, 0.0, 3.0], (1, 3, 1, 2), &dev).unwrap();
+        let g = group_logits(&x, &[0, 2]).unwrap();
+        let p_k = log_softmax_dim1(&x).unwrap().exp().unwrap();
+        let p_2 = log_softmax_dim1(&g).unwrap().exp().unwrap();
+        let want = (p_k.narrow(1, 0, 1).unwrap() + p_k.narrow(1, 2, 1).unwrap()).unwrap();
+        let got = p_2.narrow(1, 1, 1).unwrap();
+        let d = (want - got).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(d < 1e-6, "{d}");
+        assert!(group_logits(&x, &[0, 1, 2]).is_err());
+        check_grad(&[2, 4, 2, 2], &|t| group_logits(t, &[1, 3]));
     }
 
     #[test]

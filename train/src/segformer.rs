@@ -41,8 +41,13 @@ pub struct SegformerConfig {
     pub mlp_ratio: usize,
     /// Decoder channels.
     pub decoder_hidden_size: usize,
-    /// Output classes.
+    /// Output classes of the classifier.
     pub num_labels: usize,
+    /// With a multi-class classifier (e.g. ADE20K's 150): the classes that are free space. The
+    /// model's output is then two logits, the log-sum-exp of each class group
+    /// ([`crate::ops::group_logits`]), so training starts from the pretrained segmenter's own
+    /// free-space probability. Empty: the classifier's outputs are the logits.
+    pub free_classes: Vec<usize>,
 }
 
 impl SegformerConfig {
@@ -59,6 +64,22 @@ impl SegformerConfig {
             mlp_ratio: 4,
             decoder_hidden_size: 256,
             num_labels,
+            free_classes: Vec::new(),
+        }
+    }
+
+    /// SegFormer-B0 with the 150-class ADE20K classifier of `nvidia/segformer-b0-finetuned-ade-*`
+    /// grouped into free (`free_classes`, 0-based HF indices) and not free.
+    pub fn b0_ade(free_classes: Vec<usize>) -> Self {
+        Self { free_classes, ..Self::b0(150) }
+    }
+
+    /// Classes of the model's output logits: 2 with grouping, else the classifier's.
+    pub fn output_classes(&self) -> usize {
+        if self.free_classes.is_empty() {
+            self.num_labels
+        } else {
+            2
         }
     }
 
@@ -75,6 +96,7 @@ impl SegformerConfig {
             mlp_ratio: 2,
             decoder_hidden_size: 8,
             num_labels,
+            free_classes: Vec::new(),
         }
     }
 
@@ -506,7 +528,8 @@ pub fn decoder(p: &Params, feats: &[Tensor], mode: Mode) -> Result<Tensor, Train
     )?)
 }
 
-/// Full SegFormer forward: `[B,3,H,W]` → logits `[B,K,H/4,W/4]`.
+/// Full SegFormer forward: `[B,3,H,W]` → logits `[B,K,H/4,W/4]` (`K` =
+/// [`SegformerConfig::output_classes`]).
 pub fn forward(
     cfg: &SegformerConfig,
     p: &Params,
@@ -514,7 +537,12 @@ pub fn forward(
     mode: Mode,
 ) -> Result<Tensor, TrainError> {
     let feats = encoder(cfg, p, x)?;
-    decoder(p, &feats, mode)
+    let logits = decoder(p, &feats, mode)?;
+    if cfg.free_classes.is_empty() {
+        Ok(logits)
+    } else {
+        Ok(crate::ops::group_logits(&logits, &cfg.free_classes)?)
+    }
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use freespace_labeller::eval::read_stem_list;
 use freespace_onnx::export::{export_segformer, manifest_fit, segformer_manifest};
+use freespace_labeller::models::manifest::presets::ADE20K_WALKABLE;
 use freespace_onnx::frozen_head::{self, FrozenHeadConfig};
 use freespace_onnx::OnnxModel;
 use freespace_train::data::{self, Augment, Fit, TargetKind};
@@ -118,6 +119,12 @@ pub struct TrainArgs {
     /// tensors of another shape (the classifier) are skipped.
     #[arg(long)]
     pub(crate) init: Option<PathBuf>,
+    /// segformer-b0 with an ADE20K `--init` (`nvidia/segformer-b0-finetuned-ade-*`): keep its
+    /// 150-class classifier and train free space = the log-sum-exp of the walkable-ground
+    /// classes (floor, road, sidewalk, earth, rug, path, runway) against the rest, so training
+    /// starts from ADE20K's own free-space probability.
+    #[arg(long, requires = "init")]
+    pub(crate) ade_head: bool,
     /// Stop after this many epochs in this call (the schedule still spans --epochs; --resume
     /// continues).
     #[arg(long)]
@@ -174,6 +181,7 @@ impl TrainArgs {
             resume: false,
             checkpoints: None,
             init: None,
+            ade_head: false,
             stop_after: None,
             threads: None,
             predict: None,
@@ -201,6 +209,9 @@ fn check_writable(dir: &Path) -> Result<()> {
 pub fn run(a: TrainArgs) -> Result<()> {
     if a.size == 0 || (a.arch == Arch::SegformerB0 && a.size % 32 != 0) {
         bail!("--size must be a positive multiple of 32 (got {})", a.size);
+    }
+    if a.ade_head && a.arch != Arch::SegformerB0 {
+        bail!("--ade-head applies to --arch segformer-b0 (the frozen head has no pretrained classifier)");
     }
     if a.arch == Arch::FrozenHead {
         // The features model must serve --size before any photo is read.
@@ -270,7 +281,11 @@ pub fn run(a: TrainArgs) -> Result<()> {
         return run_frozen_head(&a, &train, &val, &out_dir, &ckpt);
     }
 
-    let cfg = SegformerConfig::b0(2);
+    let cfg = if a.ade_head {
+        SegformerConfig::b0_ade(ADE20K_WALKABLE.iter().map(|c| c - 1).collect())
+    } else {
+        SegformerConfig::b0(2)
+    };
     let p = cfg.init(a.seed)?;
     if let Some(init) = &a.init {
         let (loaded, skipped) = p
@@ -283,6 +298,12 @@ pub fn run(a: TrainArgs) -> Result<()> {
             loaded.len(),
             skipped.len()
         );
+        if a.ade_head && !loaded.iter().any(|n| n == "decode_head.classifier.weight") {
+            bail!(
+                "--ade-head: {} has no 150-class ADE20K classifier (decode_head.classifier.weight [150, 256]); use the safetensors of nvidia/segformer-b0-finetuned-ade-512-512, or drop --ade-head",
+                init.display()
+            );
+        }
     }
     eprintln!("SegFormer-B0: {} trainable parameters", p.count_trainable());
     if !a.export_only {
