@@ -50,7 +50,26 @@ enum Command {
     },
 }
 
+/// A closed stdout (`freespace eval … | head -1`) ends the command quietly with status 141, as a
+/// shell reports SIGPIPE, instead of `println!`'s panic and backtrace.
+fn exit_quietly_on_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        default(info)
+    }));
+}
+
 fn main() -> Result<()> {
+    exit_quietly_on_broken_pipe();
     match Cli::parse().command {
         Command::Label(a) => {
             if !label::label(a)? {

@@ -259,3 +259,26 @@ fn build_efficientnet_writes_a_model_folder_from_a_checkpoint() {
     assert_eq!(m, presets::efficientnet_lite0());
     assert!(out.join("model.onnx").is_file());
 }
+
+#[test]
+fn a_closed_stdout_ends_quietly_without_a_panic() {
+    use std::process::Stdio;
+    let t = tempfile::tempdir().expect("tmp");
+    let (pred, gt) = (t.path().join("pred"), t.path().join("gt"));
+    for d in [&pred, &gt] {
+        std::fs::create_dir_all(d).expect("mkdir");
+        image::GrayImage::from_fn(8, 8, |x, _| image::Luma([if x < 4 { 255 } else { 0 }])).save(d.join("a.png")).expect("png");
+    }
+    // A pipe whose reader is gone before the command starts.
+    let (reader, writer) = std::io::pipe().expect("pipe");
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_freespace"))
+        .args(["eval", "--pred", &pred.display().to_string(), "--gt", &gt.display().to_string()])
+        .stdout(Stdio::from(writer))
+        .stderr(Stdio::piped())
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(out.status.code(), Some(141), "{err}");
+}
