@@ -398,6 +398,14 @@ impl Intrinsics {
         Self { fx_px: 525.0 * s, fy_px: 525.0 * s, cx_px: width as f32 / 2.0, cy_px: height as f32 / 2.0 }
     }
 
+    /// The same camera at another resolution (`from` → `to`, each `(width, height)`): focal
+    /// lengths and principal point scale with the image (pixel edges map to pixel edges).
+    pub fn scaled(&self, from_w: usize, from_h: usize, to_w: usize, to_h: usize) -> Self {
+        let sx = to_w as f32 / from_w.max(1) as f32;
+        let sy = to_h as f32 / from_h.max(1) as f32;
+        Self { fx_px: self.fx_px * sx, fy_px: self.fy_px * sy, cx_px: self.cx_px * sx, cy_px: self.cy_px * sy }
+    }
+
     /// Mean focal length, pixels.
     pub fn focal_px(&self) -> f32 {
         0.5 * (self.fx_px + self.fy_px)
@@ -438,6 +446,17 @@ mod tests {
         let p = k.back_project(100.0, 300.0, 2.5);
         let (x, y) = k.project(p).unwrap();
         assert!((x - 100.0).abs() < 1e-3 && (y - 300.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn scaled_intrinsics_keep_the_rays() {
+        let k = Intrinsics { fx_px: 500.0, fy_px: 510.0, cx_px: 330.0, cy_px: 250.0 };
+        let s = k.scaled(640, 480, 320, 240);
+        // The same ray lands on the same relative position of the image.
+        let (x, y) = k.project([0.3, -0.2, 2.0]).unwrap();
+        let (xs, ys) = s.project([0.3, -0.2, 2.0]).unwrap();
+        assert!(((x + 0.5) / 2.0 - (xs + 0.5)).abs() < 1e-4 && ((y + 0.5) / 2.0 - (ys + 0.5)).abs() < 1e-4);
+        assert_eq!(Intrinsics::from_hfov(640, 480, 70.0).scaled(640, 480, 320, 240), Intrinsics::from_hfov(320, 240, 70.0));
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod appearance;
 pub mod cluster;
 pub mod dasp;
 pub mod geometry;
+pub mod grid;
 pub mod image;
 pub mod linalg;
 pub mod metrics;
