@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use freespace_core::align::FeatureGrid as CoreGrid;
+use freespace_core::geometry::GroundFit;
 use freespace_core::image::{DepthMap, Intrinsics, Mask, RgbImage};
 use freespace_core::pipeline::{run, Mode, PipelineError, PipelineInput, PipelineParams};
 use serde::Serialize;
@@ -200,6 +201,11 @@ pub struct Labelled {
     pub models: Vec<String>,
     /// Fallbacks the pipeline took.
     pub notes: Vec<String>,
+    /// The ground plane the pipeline fitted (camera frame; units of `depth`: metres for sensor
+    /// or metric depth, relative otherwise), if any: what the ROS 2 node's `~/grid` projects on.
+    pub ground: Option<GroundFit>,
+    /// Intrinsics the pipeline used, at the working resolution.
+    pub intrinsics: Intrinsics,
 }
 
 /// Loaded models plus the pipeline configuration. Sessions need `&mut` to run, so a server
@@ -339,6 +345,18 @@ impl Labeller {
         self.label_with(rgb, sensor_depth, None)
     }
 
+    /// Labels one photo taken by a calibrated camera: `camera` (intrinsics at the photo's
+    /// resolution, e.g. from a ROS `CameraInfo`) replaces the configured field of view.
+    pub fn label_with_camera(
+        &mut self,
+        rgb: &RgbImage,
+        sensor_depth: Option<&DepthMap>,
+        camera: Option<&Intrinsics>,
+    ) -> Result<Labelled, LabelError> {
+        let Self { config, depth, semantic, features, .. } = self;
+        Self::run_config(config, &config.params, camera, depth, semantic, features, rgb, sensor_depth)
+    }
+
     /// Labels one photo with other pipeline parameters than the configured ones.
     pub fn label_with(
         &mut self,
@@ -347,7 +365,7 @@ impl Labeller {
         params: Option<&PipelineParams>,
     ) -> Result<Labelled, LabelError> {
         let Self { config, depth, semantic, features, .. } = self;
-        Self::run_config(config, params.unwrap_or(&config.params), depth, semantic, features, rgb, sensor_depth)
+        Self::run_config(config, params.unwrap_or(&config.params), None, depth, semantic, features, rgb, sensor_depth)
     }
 
     /// Labels one photo with `config` instead of the labeller's own: its models must be loaded
@@ -358,13 +376,14 @@ impl Labeller {
         rgb: &RgbImage,
         sensor_depth: Option<&DepthMap>,
     ) -> Result<Labelled, LabelError> {
-        Self::run_config(config, &config.params, &mut self.depth, &mut self.semantic, &mut self.features, rgb, sensor_depth)
+        Self::run_config(config, &config.params, None, &mut self.depth, &mut self.semantic, &mut self.features, rgb, sensor_depth)
     }
 
     #[allow(clippy::too_many_arguments)]
     fn run_config(
         config: &LabellerConfig,
         params: &PipelineParams,
+        camera: Option<&Intrinsics>,
         depth_models: &mut [(String, DepthModel)],
         semantic_models: &mut [(String, SemanticPriorModel)],
         feature_models: &mut [(String, FeatureModel)],
@@ -450,7 +469,10 @@ impl Labeller {
             models.push(m.handle().name().to_string());
         }
         let grid_refs: Vec<&CoreGrid> = grids.iter().collect();
-        let intrinsics = Intrinsics::from_hfov(w, h, config.hfov_deg);
+        let intrinsics = match camera {
+            Some(k) => k.scaled(w0, h0, w, h),
+            None => Intrinsics::from_hfov(w, h, config.hfov_deg),
+        };
         let t0 = Instant::now();
         let input = PipelineInput {
             rgb: &work,
@@ -465,7 +487,7 @@ impl Labeller {
         let mask = freespace_core::postprocess::resize_mask_bilinear(&out.mask, w0, h0);
         t.upsample_ms = ms(t0);
         t.total_ms = ms(t_all);
-        Ok(Labelled { mask, depth, work_size: (w, h), timings: t, models, notes: out.notes })
+        Ok(Labelled { mask, depth, work_size: (w, h), timings: t, models, notes: out.notes, ground: out.ground, intrinsics })
     }
 }
 
