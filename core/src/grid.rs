@@ -46,7 +46,12 @@ pub struct GridParams {
 
 impl Default for GridParams {
     fn default() -> Self {
-        Self { resolution_m: 0.05, length_m: 5.0, width_m: 4.0, occlusion_margin: 0.15 }
+        Self {
+            resolution_m: 0.05,
+            length_m: 5.0,
+            width_m: 4.0,
+            occlusion_margin: 0.15,
+        }
     }
 }
 
@@ -74,13 +79,20 @@ pub enum GridError {
 impl GridParams {
     /// `(columns, rows)`: cells along `x` and along `y`.
     pub fn size(&self) -> Result<(usize, usize), GridError> {
-        for (what, value) in [("resolution", self.resolution_m), ("length", self.length_m), ("width", self.width_m)] {
+        for (what, value) in [
+            ("resolution", self.resolution_m),
+            ("length", self.length_m),
+            ("width", self.width_m),
+        ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(GridError::NotPositive { what, value });
             }
         }
         if !(self.occlusion_margin.is_finite() && self.occlusion_margin >= 0.0) {
-            return Err(GridError::NotPositive { what: "occlusion margin", value: self.occlusion_margin });
+            return Err(GridError::NotPositive {
+                what: "occlusion margin",
+                value: self.occlusion_margin,
+            });
         }
         let n = |extent: f32| (extent / self.resolution_m).ceil().min(1e9) as usize;
         let (columns, rows) = (n(self.length_m).max(1), n(self.width_m).max(1));
@@ -105,7 +117,10 @@ pub struct CameraMount {
 
 impl Default for CameraMount {
     fn default() -> Self {
-        Self { height_m: 0.6, pitch_down_deg: 0.0 }
+        Self {
+            height_m: 0.6,
+            pitch_down_deg: 0.0,
+        }
     }
 }
 
@@ -146,14 +161,20 @@ impl GroundFrame {
     pub fn from_plane(plane: &Plane, metres_per_unit: f32, source: PlaneSource) -> Option<Self> {
         let n = normalize3(plane.normal, [0.0; 3]);
         let h = plane.d * metres_per_unit;
-        if n == [0.0; 3] || !(h.is_finite() && h > 0.0) || !(metres_per_unit.is_finite() && metres_per_unit > 0.0) {
+        if n == [0.0; 3]
+            || !(h.is_finite() && h > 0.0)
+            || !(metres_per_unit.is_finite() && metres_per_unit > 0.0)
+        {
             return None;
         }
         // Forward: the optical axis on the plane; for a camera looking straight down, the
         // image's up direction.
         let along = |v: [f32; 3]| {
             let k = dot3(v, n);
-            normalize3([v[0] - k * n[0], v[1] - k * n[1], v[2] - k * n[2]], [0.0; 3])
+            normalize3(
+                [v[0] - k * n[0], v[1] - k * n[1], v[2] - k * n[2]],
+                [0.0; 3],
+            )
         };
         let mut x = along([0.0, 0.0, 1.0]);
         if x == [0.0; 3] || dot3(n, [0.0, 0.0, 1.0]).abs() > 0.999 {
@@ -177,18 +198,31 @@ impl GroundFrame {
     /// The frame of a camera at `mount.height_m` pitched down by `mount.pitch_down_deg`.
     pub fn from_mount(mount: &CameraMount) -> Option<Self> {
         let (s, c) = mount.pitch_down_deg.to_radians().sin_cos();
-        Self::from_plane(&Plane { normal: [0.0, -c, -s], d: mount.height_m }, 1.0, PlaneSource::Mount)
+        Self::from_plane(
+            &Plane {
+                normal: [0.0, -c, -s],
+                d: mount.height_m,
+            },
+            1.0,
+            PlaneSource::Mount,
+        )
     }
 
     /// The labeller's plane when it fitted one (scaled to metres by `mount.height_m` on
     /// relative depth), else `mount`'s level or pitched camera. `None` only for a degenerate
     /// mount (non-positive height).
-    pub fn choose(fit: Option<&GroundFit>, depth_scale: Option<DepthScale>, mount: &CameraMount) -> Option<Self> {
+    pub fn choose(
+        fit: Option<&GroundFit>,
+        depth_scale: Option<DepthScale>,
+        mount: &CameraMount,
+    ) -> Option<Self> {
         let fitted = fit.and_then(|f| match depth_scale {
             Some(DepthScale::Metric) => Self::from_plane(&f.plane, 1.0, PlaneSource::FittedMetric),
-            Some(DepthScale::Relative) if f.plane.d > 0.0 => {
-                Self::from_plane(&f.plane, mount.height_m / f.plane.d, PlaneSource::FittedRelative)
-            }
+            Some(DepthScale::Relative) if f.plane.d > 0.0 => Self::from_plane(
+                &f.plane,
+                mount.height_m / f.plane.d,
+                PlaneSource::FittedRelative,
+            ),
             _ => None,
         });
         fitted.or_else(|| Self::from_mount(mount))
@@ -197,12 +231,20 @@ impl GroundFrame {
     /// The camera-frame point (metres) of ground point `(x, y)`.
     pub fn to_camera(&self, x: f32, y: f32) -> [f32; 3] {
         let o = self.origin;
-        [o[0] + x * self.x[0] + y * self.y[0], o[1] + x * self.x[1] + y * self.y[1], o[2] + x * self.x[2] + y * self.y[2]]
+        [
+            o[0] + x * self.x[0] + y * self.y[0],
+            o[1] + x * self.x[1] + y * self.y[1],
+            o[2] + x * self.x[2] + y * self.y[2],
+        ]
     }
 
     /// Ground coordinates `(x, y, z)` of a camera-frame point (metres).
     pub fn from_camera(&self, p: [f32; 3]) -> [f32; 3] {
-        let d = [p[0] - self.origin[0], p[1] - self.origin[1], p[2] - self.origin[2]];
+        let d = [
+            p[0] - self.origin[0],
+            p[1] - self.origin[1],
+            p[2] - self.origin[2],
+        ];
         [dot3(d, self.x), dot3(d, self.y), dot3(d, self.z)]
     }
 
@@ -215,18 +257,40 @@ impl GroundFrame {
         let tr = m[0][0] + m[1][1] + m[2][2];
         let q = if tr > 0.0 {
             let s = (tr + 1.0).sqrt() * 2.0;
-            [(m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, 0.25 * s]
+            [
+                (m[2][1] - m[1][2]) / s,
+                (m[0][2] - m[2][0]) / s,
+                (m[1][0] - m[0][1]) / s,
+                0.25 * s,
+            ]
         } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
             let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
-            [0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s]
+            [
+                0.25 * s,
+                (m[0][1] + m[1][0]) / s,
+                (m[0][2] + m[2][0]) / s,
+                (m[2][1] - m[1][2]) / s,
+            ]
         } else if m[1][1] > m[2][2] {
             let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
-            [(m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s]
+            [
+                (m[0][1] + m[1][0]) / s,
+                0.25 * s,
+                (m[1][2] + m[2][1]) / s,
+                (m[0][2] - m[2][0]) / s,
+            ]
         } else {
             let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
-            [(m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s, (m[1][0] - m[0][1]) / s]
+            [
+                (m[0][2] + m[2][0]) / s,
+                (m[1][2] + m[2][1]) / s,
+                0.25 * s,
+                (m[1][0] - m[0][1]) / s,
+            ]
         };
-        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt().max(1e-12);
+        let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            .sqrt()
+            .max(1e-12);
         [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
     }
 }
@@ -259,12 +323,14 @@ impl GroundGrid {
     pub fn index(&self, x: f32, y: f32) -> Option<(usize, usize)> {
         let i = ((x - self.corner[0]) / self.resolution_m).floor();
         let j = ((y - self.corner[1]) / self.resolution_m).floor();
-        (i >= 0.0 && j >= 0.0 && (i as usize) < self.columns && (j as usize) < self.rows).then(|| (i as usize, j as usize))
+        (i >= 0.0 && j >= 0.0 && (i as usize) < self.columns && (j as usize) < self.rows)
+            .then(|| (i as usize, j as usize))
     }
 
     /// The value of the cell holding ground point `(x, y)`, if inside.
     pub fn at(&self, x: f32, y: f32) -> Option<i8> {
-        self.index(x, y).map(|(i, j)| self.cells[j * self.columns + i])
+        self.index(x, y)
+            .map(|(i, j)| self.cells[j * self.columns + i])
     }
 
     /// Counts of `(free, occupied, unknown)` cells.
@@ -291,7 +357,9 @@ pub fn project_mask(
     let res = p.resolution_m;
     let corner = [0.0, -0.5 * rows as f32 * res];
     let mut cells = vec![UNKNOWN; columns * rows];
-    let depth = depth.filter(|d| d.width() > 0 && d.height() > 0).map(|d| d.normalised(RELATIVE_REFERENCE_M));
+    let depth = depth
+        .filter(|d| d.width() > 0 && d.height() > 0)
+        .map(|d| d.normalised(RELATIVE_REFERENCE_M));
     for j in 0..rows {
         let y = corner[1] + (j as f32 + 0.5) * res;
         for i in 0..columns {
@@ -301,7 +369,9 @@ pub fn project_mask(
             if pc[2] <= 1e-3 {
                 continue;
             }
-            let Some((u, v)) = intrinsics.project(pc) else { continue };
+            let Some((u, v)) = intrinsics.project(pc) else {
+                continue;
+            };
             let (u, v) = (u.round(), v.round());
             if !(u >= 0.0 && v >= 0.0 && u < mw as f32 && v < mh as f32) {
                 continue;
@@ -327,7 +397,14 @@ pub fn project_mask(
             cells[j * columns + i] = value;
         }
     }
-    Ok(GroundGrid { columns, rows, resolution_m: res, cells, corner, frame: *frame })
+    Ok(GroundGrid {
+        columns,
+        rows,
+        resolution_m: res,
+        cells,
+        corner,
+        frame: *frame,
+    })
 }
 
 #[cfg(test)]
@@ -349,7 +426,9 @@ mod tests {
     fn truth(s: &Scene, x: f32, y: f32, margin: f32) -> Option<Option<bool>> {
         let p = scene_point(s, x, y);
         let (w, h) = (s.rgb.width() as i64, s.rgb.height() as i64);
-        let Some((u, v)) = s.intrinsics.project(p) else { return Some(None) };
+        let Some((u, v)) = s.intrinsics.project(p) else {
+            return Some(None);
+        };
         let (u, v) = (u.round() as i64, v.round() as i64);
         if p[2] <= 0.0 || u < 0 || v < 0 || u >= w || v >= h {
             return Some(None);
@@ -391,13 +470,20 @@ mod tests {
     }
 
     /// Checks every cell whose truth is unambiguous; returns (checked free, occupied, unseen).
-    fn check_cells(s: &Scene, g: &GroundGrid, with_depth: bool, tolerance: f64) -> (usize, usize, usize) {
+    fn check_cells(
+        s: &Scene,
+        g: &GroundGrid,
+        with_depth: bool,
+        tolerance: f64,
+    ) -> (usize, usize, usize) {
         let (mut n, mut wrong) = ([0usize; 3], 0usize);
         for j in 0..g.rows {
             for i in 0..g.columns {
                 let x = g.corner[0] + (i as f32 + 0.5) * g.resolution_m;
                 let y = g.corner[1] + (j as f32 + 0.5) * g.resolution_m;
-                let Some(t) = truth(s, x, y, 0.15) else { continue };
+                let Some(t) = truth(s, x, y, 0.15) else {
+                    continue;
+                };
                 let want = match t {
                     Some(true) => FREE,
                     Some(false) => OCCUPIED,
@@ -406,7 +492,10 @@ mod tests {
                         let p = scene_point(s, x, y);
                         let in_view = s.intrinsics.project(p).is_some_and(|(u, v)| {
                             let (u, v) = (u.round(), v.round());
-                            u >= 0.0 && v >= 0.0 && u < s.rgb.width() as f32 && v < s.rgb.height() as f32
+                            u >= 0.0
+                                && v >= 0.0
+                                && u < s.rgb.width() as f32
+                                && v < s.rgb.height() as f32
                         });
                         if in_view && !with_depth {
                             OCCUPIED
@@ -437,14 +526,22 @@ mod tests {
     #[test]
     fn cells_of_a_rendered_scene_are_free_occupied_or_unseen() {
         for seed in 0..4 {
-            let s = render(&SceneParams { width: 320, height: 240, seed, ..Default::default() });
+            let s = render(&SceneParams {
+                width: 320,
+                height: 240,
+                seed,
+                ..Default::default()
+            });
             let p = GridParams::default();
             let frame = true_frame(&s);
             let g = project_mask(&s.free, &s.intrinsics, &frame, Some(&s.depth_exact), &p).unwrap();
             assert_eq!((g.columns, g.rows), (100, 80));
             // The true plane and the true mask: every unambiguous cell exactly right.
             let (free, occupied, unseen) = check_cells(&s, &g, true, 0.0);
-            assert!(free > 200 && occupied > 20 && unseen > 200, "seed {seed}: checked {free}/{occupied}/{unseen}");
+            assert!(
+                free > 200 && occupied > 20 && unseen > 200,
+                "seed {seed}: checked {free}/{occupied}/{unseen}"
+            );
             // Right under the camera and far to the side are outside a 60° view.
             assert_eq!(g.at(0.05, 0.0), Some(UNKNOWN), "seed {seed}");
             assert_eq!(g.at(0.3, 1.9), Some(UNKNOWN), "seed {seed}");
@@ -458,34 +555,84 @@ mod tests {
     fn the_pipelines_fitted_plane_gives_the_same_cells() {
         use crate::pipeline::{run, PipelineInput, PipelineParams};
         for seed in 0..3 {
-            let s = render(&SceneParams { width: 320, height: 240, seed, ..Default::default() });
-            let input = PipelineInput { rgb: &s.rgb, depth: Some(&s.depth), intrinsics: s.intrinsics, features: &[], semantic_prior: None };
+            let s = render(&SceneParams {
+                width: 320,
+                height: 240,
+                seed,
+                ..Default::default()
+            });
+            let input = PipelineInput {
+                rgb: &s.rgb,
+                depth: Some(&s.depth),
+                intrinsics: s.intrinsics,
+                features: &[],
+                semantic_prior: None,
+            };
             let out = run(&input, &PipelineParams::default()).unwrap();
             let mount = CameraMount::default();
-            let metric = GroundFrame::choose(out.ground.as_ref(), Some(DepthScale::Metric), &mount).unwrap();
+            let metric =
+                GroundFrame::choose(out.ground.as_ref(), Some(DepthScale::Metric), &mount).unwrap();
             assert_eq!(metric.source, PlaneSource::FittedMetric, "seed {seed}");
             assert!((metric.camera_height_m - s.camera_height_m).abs() < 0.05 * s.camera_height_m);
             // The ground-truth mask through the fitted plane: cells as through the true plane,
             // but for a few at the edges of the view and of obstacles.
-            let g = project_mask(&s.free, &s.intrinsics, &metric, Some(&s.depth), &GridParams::default()).unwrap();
+            let g = project_mask(
+                &s.free,
+                &s.intrinsics,
+                &metric,
+                Some(&s.depth),
+                &GridParams::default(),
+            )
+            .unwrap();
             check_cells(&s, &g, true, 0.03);
             // Relative depth (×3, unknown scale) with the mount's height gives the metric frame.
             let mut rel = s.depth.clone();
             rel.as_mut_slice().iter_mut().for_each(|v| *v *= 3.0);
-            let rel = DepthMap::from_raw(rel.width(), rel.height(), rel.as_slice().to_vec(), DepthScale::Relative).unwrap();
-            let input = PipelineInput { depth: Some(&rel), ..input };
+            let rel = DepthMap::from_raw(
+                rel.width(),
+                rel.height(),
+                rel.as_slice().to_vec(),
+                DepthScale::Relative,
+            )
+            .unwrap();
+            let input = PipelineInput {
+                depth: Some(&rel),
+                ..input
+            };
             let out = run(&input, &PipelineParams::default()).unwrap();
-            let mount = CameraMount { height_m: s.camera_height_m, ..Default::default() };
-            let relative = GroundFrame::choose(out.ground.as_ref(), Some(DepthScale::Relative), &mount).unwrap();
+            let mount = CameraMount {
+                height_m: s.camera_height_m,
+                ..Default::default()
+            };
+            let relative =
+                GroundFrame::choose(out.ground.as_ref(), Some(DepthScale::Relative), &mount)
+                    .unwrap();
             assert_eq!(relative.source, PlaneSource::FittedRelative);
             assert!((relative.camera_height_m - s.camera_height_m).abs() < 1e-4);
             for k in 0..3 {
-                assert!((relative.z[k] - metric.z[k]).abs() < 0.02, "seed {seed}: {relative:?} vs {metric:?}");
+                assert!(
+                    (relative.z[k] - metric.z[k]).abs() < 0.02,
+                    "seed {seed}: {relative:?} vs {metric:?}"
+                );
             }
-            let g = project_mask(&s.free, &s.intrinsics, &relative, Some(&rel), &GridParams::default()).unwrap();
+            let g = project_mask(
+                &s.free,
+                &s.intrinsics,
+                &relative,
+                Some(&rel),
+                &GridParams::default(),
+            )
+            .unwrap();
             check_cells(&s, &g, true, 0.03);
             // The labeller's actual mask: mostly free where the floor is.
-            let g = project_mask(&out.mask, &s.intrinsics, &relative, Some(&rel), &GridParams::default()).unwrap();
+            let g = project_mask(
+                &out.mask,
+                &s.intrinsics,
+                &relative,
+                Some(&rel),
+                &GridParams::default(),
+            )
+            .unwrap();
             let (free, _, _) = g.counts();
             assert!(free > 300, "seed {seed}: {free} free cells");
         }
@@ -493,24 +640,58 @@ mod tests {
 
     #[test]
     fn without_a_plane_the_mount_is_used() {
-        let s = render(&SceneParams { width: 160, height: 120, seed: 2, ..Default::default() });
-        let mount = CameraMount { height_m: s.camera_height_m, pitch_down_deg: s.pitch_down_deg };
+        let s = render(&SceneParams {
+            width: 160,
+            height: 120,
+            seed: 2,
+            ..Default::default()
+        });
+        let mount = CameraMount {
+            height_m: s.camera_height_m,
+            pitch_down_deg: s.pitch_down_deg,
+        };
         let f = GroundFrame::choose(None, None, &mount).unwrap();
         assert_eq!(f.source, PlaneSource::Mount);
         let t = true_frame(&s);
         for k in 0..3 {
-            assert!((f.origin[k] - t.origin[k]).abs() < 1e-5 && (f.x[k] - t.x[k]).abs() < 1e-5 && (f.y[k] - t.y[k]).abs() < 1e-5);
+            assert!(
+                (f.origin[k] - t.origin[k]).abs() < 1e-5
+                    && (f.x[k] - t.x[k]).abs() < 1e-5
+                    && (f.y[k] - t.y[k]).abs() < 1e-5
+            );
         }
         // Level camera: x forward is the optical axis, y left is −x of the camera, z up is −y.
-        let level = GroundFrame::from_mount(&CameraMount { height_m: 1.0, pitch_down_deg: 0.0 }).unwrap();
-        assert_eq!((level.x, level.y, level.z, level.origin), ([0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]));
+        let level = GroundFrame::from_mount(&CameraMount {
+            height_m: 1.0,
+            pitch_down_deg: 0.0,
+        })
+        .unwrap();
+        assert_eq!(
+            (level.x, level.y, level.z, level.origin),
+            (
+                [0.0, 0.0, 1.0],
+                [-1.0, 0.0, 0.0],
+                [0.0, -1.0, 0.0],
+                [0.0, 1.0, 0.0]
+            )
+        );
         assert_eq!(level.to_camera(2.0, 0.5), [-0.5, 1.0, 2.0]);
-        assert!(GroundFrame::from_mount(&CameraMount { height_m: 0.0, pitch_down_deg: 0.0 }).is_none());
+        assert!(GroundFrame::from_mount(&CameraMount {
+            height_m: 0.0,
+            pitch_down_deg: 0.0
+        })
+        .is_none());
     }
 
     #[test]
     fn the_quaternion_rotates_ground_axes_onto_the_frame() {
-        let s = render(&SceneParams { width: 64, height: 48, seed: 1, pitch_down_deg: 25.0, ..Default::default() });
+        let s = render(&SceneParams {
+            width: 64,
+            height: 48,
+            seed: 1,
+            pitch_down_deg: 25.0,
+            ..Default::default()
+        });
         let f = true_frame(&s);
         let [qx, qy, qz, qw] = f.quaternion();
         let rot = |v: [f32; 3]| {
@@ -519,29 +700,74 @@ mod tests {
             let t = cross3(q, v);
             let t = [2.0 * t[0], 2.0 * t[1], 2.0 * t[2]];
             let u = cross3(q, t);
-            [v[0] + qw * t[0] + u[0], v[1] + qw * t[1] + u[1], v[2] + qw * t[2] + u[2]]
+            [
+                v[0] + qw * t[0] + u[0],
+                v[1] + qw * t[1] + u[1],
+                v[2] + qw * t[2] + u[2],
+            ]
         };
-        for (e, axis) in [([1.0, 0.0, 0.0], f.x), ([0.0, 1.0, 0.0], f.y), ([0.0, 0.0, 1.0], f.z)] {
+        for (e, axis) in [
+            ([1.0, 0.0, 0.0], f.x),
+            ([0.0, 1.0, 0.0], f.y),
+            ([0.0, 0.0, 1.0], f.z),
+        ] {
             let r = rot(e);
             for k in 0..3 {
                 assert!((r[k] - axis[k]).abs() < 1e-5, "{r:?} vs {axis:?}");
             }
         }
-        let g = project_mask(&s.free, &s.intrinsics, &f, None, &GridParams { length_m: 1.0, width_m: 1.0, ..Default::default() }).unwrap();
+        let g = project_mask(
+            &s.free,
+            &s.intrinsics,
+            &f,
+            None,
+            &GridParams {
+                length_m: 1.0,
+                width_m: 1.0,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let o = g.origin_in_camera();
         let back = f.from_camera(o);
-        assert!((back[0] - 0.0).abs() < 1e-5 && (back[1] + 0.5).abs() < 1e-5 && back[2].abs() < 1e-5);
+        assert!(
+            (back[0] - 0.0).abs() < 1e-5 && (back[1] + 0.5).abs() < 1e-5 && back[2].abs() < 1e-5
+        );
     }
 
     #[test]
     fn bad_parameters_are_errors() {
         let bad = |p: GridParams| p.size().is_err();
-        assert!(bad(GridParams { resolution_m: 0.0, ..Default::default() }));
-        assert!(bad(GridParams { resolution_m: f32::NAN, ..Default::default() }));
-        assert!(bad(GridParams { length_m: -1.0, ..Default::default() }));
-        assert!(bad(GridParams { width_m: f32::INFINITY, ..Default::default() }));
-        assert!(bad(GridParams { resolution_m: 1e-6, ..Default::default() }));
+        assert!(bad(GridParams {
+            resolution_m: 0.0,
+            ..Default::default()
+        }));
+        assert!(bad(GridParams {
+            resolution_m: f32::NAN,
+            ..Default::default()
+        }));
+        assert!(bad(GridParams {
+            length_m: -1.0,
+            ..Default::default()
+        }));
+        assert!(bad(GridParams {
+            width_m: f32::INFINITY,
+            ..Default::default()
+        }));
+        assert!(bad(GridParams {
+            resolution_m: 1e-6,
+            ..Default::default()
+        }));
         assert_eq!(GridParams::default().size(), Ok((100, 80)));
-        assert_eq!(GridParams { resolution_m: 0.3, length_m: 1.0, width_m: 1.0, ..Default::default() }.size(), Ok((4, 4)));
+        assert_eq!(
+            GridParams {
+                resolution_m: 0.3,
+                length_m: 1.0,
+                width_m: 1.0,
+                ..Default::default()
+            }
+            .size(),
+            Ok((4, 4))
+        );
     }
 }
