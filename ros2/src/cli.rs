@@ -41,6 +41,10 @@ pub struct Ros2Args {
     /// Registered depth topic (sensor_msgs/Image 16UC1 mm or 32FC1 m), paired by stamp.
     #[arg(long)]
     pub depth_topic: Option<String>,
+    /// sensor_msgs/CameraInfo topic of the colour camera (intrinsics; otherwise the default
+    /// field of view).
+    #[arg(long)]
+    pub camera_info_topic: Option<String>,
     /// Largest image/depth stamp difference for a pair, ms [default: 50].
     #[arg(long)]
     pub sync_tolerance_ms: Option<f64>,
@@ -68,6 +72,31 @@ pub struct Ros2Args {
     /// Seconds between statistics log lines, 0 = only at exit [default: 10].
     #[arg(long)]
     pub stats_period_s: Option<f64>,
+    /// Publish ~/grid (nav_msgs/OccupancyGrid on the ground plane) [default: true].
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub grid: Option<bool>,
+    /// Grid cell side, metres [default: 0.05].
+    #[arg(long)]
+    pub grid_resolution: Option<f32>,
+    /// Grid extent ahead of the camera, metres [default: 5].
+    #[arg(long)]
+    pub grid_length: Option<f32>,
+    /// Grid extent across, centred on the optical axis, metres [default: 4].
+    #[arg(long)]
+    pub grid_width: Option<f32>,
+    /// Camera height above the floor, metres: scales monocular depth's plane, and is the floor
+    /// when no plane was fitted [default: 0.6].
+    #[arg(long)]
+    pub camera_height: Option<f32>,
+    /// Downward camera pitch, degrees, used when no plane was fitted [default: 0].
+    #[arg(long)]
+    pub camera_pitch: Option<f32>,
+    /// Seconds between /diagnostics messages, 0 = none [default: 1].
+    #[arg(long)]
+    pub diagnostics_period_s: Option<f64>,
+    /// Serve Prometheus /metrics on this TCP port (every interface) [default: off].
+    #[arg(long)]
+    pub metrics_port: Option<u16>,
     /// Pipeline mode: default (geometric), paper, tsutsui.
     #[arg(long)]
     pub mode: Option<String>,
@@ -119,10 +148,12 @@ impl Ros2Args {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { p.$f = Some(v.clone()); } )* };
         }
         set!(namespace, image_topic, compressed, sync_tolerance_ms, method, workers, reliable, overlay, max_pixels, stats_period_s, work_size, no_flip, threads);
-        set_opt!(depth_topic, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
+        set!(grid, grid_resolution, grid_length, grid_width, camera_height, camera_pitch, diagnostics_period_s);
+        set_opt!(depth_topic, camera_info_topic, metrics_port, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
         if p.workers == 0 {
             anyhow::bail!("workers must be at least 1");
         }
+        crate::node::check_params(&p)?;
         Ok(p)
     }
 

@@ -3,11 +3,12 @@
 
 use std::io::Cursor;
 
-use freespace_core::image::{DepthMap, DepthScale, Mask, RgbImage};
+use freespace_core::grid::GroundGrid;
+use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
 use serde_bytes::ByteBuf;
 use thiserror::Error;
 
-use crate::msg::{CompressedImage, Header, Image};
+use crate::msg::{CameraInfo, CompressedImage, Header, Image, MapMetaData, OccupancyGrid, Point, Pose, Quaternion};
 
 /// Smallest accepted image side, pixels (as the HTTP server).
 pub const MIN_SIDE: usize = 16;
@@ -222,6 +223,52 @@ pub fn overlay_msg(header: &Header, rgb: &RgbImage, mask: &Mask) -> Image {
     }
 }
 
+/// `~/grid`: the ground grid with the input's header; `info.origin` is cell (0, 0)'s corner
+/// and the ground frame's orientation, both in the input's frame (`header.frame_id`).
+pub fn grid_msg(header: &Header, grid: &GroundGrid) -> OccupancyGrid {
+    let o = grid.origin_in_camera();
+    let q = grid.frame.quaternion();
+    OccupancyGrid {
+        header: header.clone(),
+        info: MapMetaData {
+            map_load_time: header.stamp,
+            resolution: grid.resolution_m,
+            width: grid.columns as u32,
+            height: grid.rows as u32,
+            origin: Pose {
+                position: Point { x: o[0] as f64, y: o[1] as f64, z: o[2] as f64 },
+                orientation: Quaternion { x: q[0] as f64, y: q[1] as f64, z: q[2] as f64, w: q[3] as f64 },
+            },
+        },
+        data: grid.cells.clone(),
+    }
+}
+
+/// The intrinsics of `info` for an image of `width`×`height` (scaled when the calibration was
+/// made at another resolution of the same aspect ratio). `None` for an uncalibrated or unusable
+/// `k` (zero or non-finite focal lengths, a principal point outside the image) or a size that
+/// does not scale.
+pub fn camera_info_intrinsics(info: &CameraInfo, width: usize, height: usize) -> Option<Intrinsics> {
+    let k = &info.k;
+    let (fx, fy, cx, cy) = (k[0], k[4], k[2], k[5]);
+    let (cw, ch) = match (info.width as usize, info.height as usize) {
+        (0, _) | (_, 0) => (width, height),
+        s => s,
+    };
+    if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) || fx <= 0.0 || fy <= 0.0 {
+        return None;
+    }
+    if cx < 0.0 || cy < 0.0 || cx > cw as f64 || cy > ch as f64 {
+        return None;
+    }
+    let (sx, sy) = (width as f64 / cw as f64, height as f64 / ch as f64);
+    if (sx / sy - 1.0).abs() > 0.01 {
+        return None;
+    }
+    // ROS (OpenCV) puts pixel centres at integers, this crate's intrinsics at half-integers.
+    Some(Intrinsics { fx_px: (fx * sx) as f32, fy_px: (fy * sy) as f32, cx_px: ((cx + 0.5) * sx) as f32, cy_px: ((cy + 0.5) * sy) as f32 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -286,5 +333,23 @@ mod tests {
         assert_eq!(compressed_to_rgb(&c, 1000).unwrap_err().kind(), "bad_compressed");
         let c = CompressedImage { data: ByteBuf::from(png), ..c };
         assert_eq!(compressed_to_rgb(&c, 100).unwrap_err().kind(), "bad_size");
+    }
+
+    #[test]
+    fn camera_info_intrinsics_are_checked_and_scaled() {
+        let mut info = CameraInfo { width: 640, height: 480, ..Default::default() };
+        info.k = [500.0, 0.0, 319.5, 0.0, 500.0, 239.5, 0.0, 0.0, 1.0];
+        let k = camera_info_intrinsics(&info, 640, 480).unwrap();
+        assert_eq!((k.fx_px, k.cx_px, k.cy_px), (500.0, 320.0, 240.0));
+        let half = camera_info_intrinsics(&info, 320, 240).unwrap();
+        assert_eq!((half.fx_px, half.fy_px, half.cx_px, half.cy_px), (250.0, 250.0, 160.0, 120.0));
+        assert!(camera_info_intrinsics(&info, 640, 240).is_none(), "another aspect ratio");
+        info.k[0] = 0.0;
+        assert!(camera_info_intrinsics(&info, 640, 480).is_none(), "uncalibrated");
+        info.k[0] = f64::NAN;
+        assert!(camera_info_intrinsics(&info, 640, 480).is_none());
+        info.k[0] = 500.0;
+        info.k[2] = 1e9;
+        assert!(camera_info_intrinsics(&info, 640, 480).is_none(), "principal point outside");
     }
 }

@@ -94,6 +94,12 @@ pub mod types {
     pub const COMPRESSED_IMAGE: (&str, &str) = ("sensor_msgs", "CompressedImage");
     /// `vision_msgs/LabelInfo`.
     pub const LABEL_INFO: (&str, &str) = ("vision_msgs", "LabelInfo");
+    /// `sensor_msgs/CameraInfo`.
+    pub const CAMERA_INFO: (&str, &str) = ("sensor_msgs", "CameraInfo");
+    /// `nav_msgs/OccupancyGrid`.
+    pub const OCCUPANCY_GRID: (&str, &str) = ("nav_msgs", "OccupancyGrid");
+    /// `diagnostic_msgs/DiagnosticArray`.
+    pub const DIAGNOSTIC_ARRAY: (&str, &str) = ("diagnostic_msgs", "DiagnosticArray");
 }
 
 /// The mask's classes: 0 not free, 1 free.
@@ -106,4 +112,138 @@ pub fn label_info(threshold: f32) -> LabelInfo {
         ],
         threshold,
     }
+}
+
+/// `sensor_msgs/RegionOfInterest`.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegionOfInterest {
+    /// Left column.
+    pub x_offset: u32,
+    /// Top row.
+    pub y_offset: u32,
+    /// Rows.
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// Whether to rectify.
+    pub do_rectify: bool,
+}
+
+/// `sensor_msgs/CameraInfo` (the node reads `width`, `height` and the intrinsics `k`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct CameraInfo {
+    /// Stamp and frame.
+    pub header: Header,
+    /// Calibrated image rows.
+    pub height: u32,
+    /// Calibrated image columns.
+    pub width: u32,
+    /// `plumb_bob`, `rational_polynomial`, …
+    pub distortion_model: String,
+    /// Distortion coefficients.
+    pub d: Vec<f64>,
+    /// Intrinsics, row-major 3×3: `[fx 0 cx; 0 fy cy; 0 0 1]`.
+    pub k: [f64; 9],
+    /// Rectification rotation.
+    pub r: [f64; 9],
+    /// Projection, row-major 3×4.
+    pub p: [f64; 12],
+    /// Horizontal binning.
+    pub binning_x: u32,
+    /// Vertical binning.
+    pub binning_y: u32,
+    /// Region of interest.
+    pub roi: RegionOfInterest,
+}
+
+/// `geometry_msgs/Point`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Point {
+    /// x, metres.
+    pub x: f64,
+    /// y, metres.
+    pub y: f64,
+    /// z, metres.
+    pub z: f64,
+}
+
+/// `geometry_msgs/Quaternion`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Quaternion {
+    /// x.
+    pub x: f64,
+    /// y.
+    pub y: f64,
+    /// z.
+    pub z: f64,
+    /// w.
+    pub w: f64,
+}
+
+/// `geometry_msgs/Pose`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    /// Position.
+    pub position: Point,
+    /// Orientation.
+    pub orientation: Quaternion,
+}
+
+/// `nav_msgs/MapMetaData`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MapMetaData {
+    /// When the map was made (the input image's stamp).
+    pub map_load_time: Time,
+    /// Metres per cell.
+    pub resolution: f32,
+    /// Cells along the grid's x.
+    pub width: u32,
+    /// Cells along the grid's y.
+    pub height: u32,
+    /// Pose of cell (0, 0)'s corner in `header.frame_id`.
+    pub origin: Pose,
+}
+
+/// `nav_msgs/OccupancyGrid`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OccupancyGrid {
+    /// Stamp and frame (the input image's).
+    pub header: Header,
+    /// Geometry.
+    pub info: MapMetaData,
+    /// Row-major cells: 0 free, 100 occupied, −1 unknown.
+    pub data: Vec<i8>,
+}
+
+/// `diagnostic_msgs/KeyValue`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct KeyValue {
+    /// Name.
+    pub key: String,
+    /// Value as text.
+    pub value: String,
+}
+
+/// `diagnostic_msgs/DiagnosticStatus`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DiagnosticStatus {
+    /// 0 OK, 1 WARN, 2 ERROR, 3 STALE.
+    pub level: u8,
+    /// `<node>: <task>`.
+    pub name: String,
+    /// One line summary.
+    pub message: String,
+    /// What it runs on.
+    pub hardware_id: String,
+    /// Counters.
+    pub values: Vec<KeyValue>,
+}
+
+/// `diagnostic_msgs/DiagnosticArray`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DiagnosticArray {
+    /// Stamp (now) and empty frame.
+    pub header: Header,
+    /// One status per task.
+    pub status: Vec<DiagnosticStatus>,
 }

@@ -8,7 +8,7 @@
 //! input's header and wakes from its poll at once ([`mio1::Waker`]).
 
 use std::collections::VecDeque;
-use std::net::IpAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,8 +17,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use freespace_core::image::{DepthMap, Mask, RgbImage};
-use freespace_labeller::label::Labeller;
+use freespace_core::grid::{project_mask, CameraMount, GridParams, GroundFrame, GroundGrid, PlaneSource};
+use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
+use freespace_labeller::label::{Labelled, Labeller};
 use freespace_labeller::models::{self, SegmenterModel};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
 use freespace_labeller::runtime::SessionConfig;
@@ -28,7 +29,8 @@ use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile, Subscription};
 
 use crate::convert::{self, InputError};
-use crate::msg::{self, CompressedImage, Header, Image, LabelInfo};
+use crate::diag::{self, MetricsServer};
+use crate::msg::{self, CameraInfo, CompressedImage, DiagnosticArray, Header, Image, LabelInfo, OccupancyGrid};
 use crate::names::{Remap, Resolver};
 use crate::params::{Method, Params, NODE_NAME};
 use crate::slot::LatestSlot;
@@ -62,6 +64,8 @@ pub struct Topics {
     pub compressed: bool,
     /// Depth input.
     pub depth: Option<String>,
+    /// CameraInfo input.
+    pub camera_info: Option<String>,
     /// `~/mask`.
     pub mask: String,
     /// `~/probability`.
@@ -70,6 +74,10 @@ pub struct Topics {
     pub label_info: String,
     /// `~/overlay`.
     pub overlay: String,
+    /// `~/grid`.
+    pub grid: String,
+    /// `/diagnostics`.
+    pub diagnostics: String,
 }
 
 impl NodeConfig {
@@ -87,10 +95,13 @@ impl NodeConfig {
             image,
             compressed,
             depth: p.depth_topic.as_deref().map(|d| r.topic(d)),
+            camera_info: p.camera_info_topic.as_deref().map(|d| r.topic(d)),
             mask: r.topic("~/mask"),
             probability: r.topic("~/probability"),
             label_info: r.topic("~/label_info"),
             overlay: r.topic("~/overlay"),
+            grid: r.topic("~/grid"),
+            diagnostics: r.topic("/diagnostics"),
         }
     }
 
@@ -134,13 +145,63 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
     })
 }
 
+/// Parameters the node checks before it loads anything (the pipeline's are checked by the
+/// policy).
+pub fn check_params(p: &Params) -> Result<()> {
+    if p.workers == 0 {
+        bail!("workers must be at least 1");
+    }
+    if p.grid {
+        grid_params(p).size().context("grid parameters")?;
+        if !(p.camera_height.is_finite() && p.camera_height > 0.0) {
+            bail!("camera_height must be a positive number of metres, got {}", p.camera_height);
+        }
+        if !p.camera_pitch.is_finite() {
+            bail!("camera_pitch must be a number of degrees, got {}", p.camera_pitch);
+        }
+    }
+    Ok(())
+}
+
+/// The grid geometry of the parameters.
+pub fn grid_params(p: &Params) -> GridParams {
+    GridParams { resolution_m: p.grid_resolution, length_m: p.grid_length, width_m: p.grid_width, ..GridParams::default() }
+}
+
+/// The camera mount of the parameters (scale of monocular depth; floor when no plane).
+pub fn mount(p: &Params) -> CameraMount {
+    CameraMount { height_m: p.camera_height, pitch_down_deg: p.camera_pitch }
+}
+
+/// The `~/grid` of one labelled frame: `mask` projected onto the labeller's ground plane (from
+/// `labelled`, method auto) or, without one, onto the floor of [`mount`]. Intrinsics: those the
+/// labeller used, else `camera` (CameraInfo), else the labeller's default field of view. Depth
+/// (the labeller's) tells occluded cells from obstacles when the plane was fitted on it.
+pub fn grid_for(p: &Params, mask: &Mask, labelled: Option<&Labelled>, camera: Option<&Intrinsics>) -> Result<GroundGrid> {
+    let (w, h) = (mask.width(), mask.height());
+    let intrinsics = match (labelled, camera) {
+        (Some(l), _) => l.intrinsics.scaled(l.work_size.0, l.work_size.1, w, h),
+        (None, Some(k)) => *k,
+        (None, None) => Intrinsics::default_for(w, h),
+    };
+    let depth = labelled.and_then(|l| l.depth.as_ref());
+    let frame = GroundFrame::choose(labelled.and_then(|l| l.ground.as_ref()), depth.map(|d| d.scale()), &mount(p))
+        .ok_or_else(|| anyhow!("no ground frame: camera_height {} is not a positive height", p.camera_height))?;
+    // Depth of another scale than the plane's says nothing about occlusion.
+    let depth = depth.filter(|d| frame.source != PlaneSource::Mount || d.scale() == DepthScale::Metric);
+    Ok(project_mask(mask, &intrinsics, &frame, depth, &grid_params(p))?)
+}
 
 /// One frame for a worker.
 struct Frame {
     header: Header,
     rgb: RgbImage,
     depth: Option<DepthMap>,
+    /// Intrinsics from CameraInfo at this frame's size.
+    camera: Option<Intrinsics>,
     received: Instant,
+    /// When it was decoded and checked (put in the slot).
+    decoded: Instant,
 }
 
 /// A worker's result.
@@ -150,7 +211,17 @@ struct Output {
     /// P(free) per pixel when the method gives one (the segmenter); else the mask as 0/1.
     probability: Option<Vec<f32>>,
     rgb: Option<RgbImage>,
+    grid: Option<GroundGrid>,
     received: Instant,
+    /// When the worker finished.
+    done: Instant,
+}
+
+/// What a labelling gives.
+struct Labelling {
+    mask: Mask,
+    probability: Option<Vec<f32>>,
+    labelled: Option<Labelled>,
 }
 
 enum Engine {
@@ -190,12 +261,16 @@ impl Engine {
         }
     }
 
-    fn run(&mut self, f: &Frame) -> Result<(Mask, Option<Vec<f32>>)> {
+    fn run(&mut self, f: &Frame) -> Result<Labelling> {
         match self {
-            Engine::Auto(l) => Ok((l.label(&f.rgb, f.depth.as_ref())?.mask, None)),
+            Engine::Auto(l) => {
+                let mut out = l.label_with_camera(&f.rgb, f.depth.as_ref(), f.camera.as_ref())?;
+                let mask = std::mem::replace(&mut out.mask, Mask::new(0, 0));
+                Ok(Labelling { mask, probability: None, labelled: Some(out) })
+            }
             Engine::Model(s) => {
                 let seg = s.predict(&f.rgb)?;
-                Ok((seg.argmax, Some(seg.probability)))
+                Ok(Labelling { mask: seg.argmax, probability: Some(seg.probability), labelled: None })
             }
         }
     }
@@ -204,6 +279,8 @@ impl Engine {
 /// A node started by [`start`].
 pub struct RunningNode {
     stats: Arc<Stats>,
+    /// Where `/metrics` listens, with `metrics_port`.
+    pub metrics_addr: Option<SocketAddr>,
     stop: Arc<AtomicBool>,
     thread: Option<std::thread::JoinHandle<Result<()>>>,
     /// The topic names in use.
@@ -247,9 +324,12 @@ pub fn start(config: NodeConfig) -> Result<RunningNode> {
     let thread = std::thread::Builder::new()
         .name("freespace-ros2".into())
         .spawn(move || run(&config, &st, &s, Some(ready_tx)))?;
-    let mut node = RunningNode { stats, stop, thread: Some(thread), topics };
+    let mut node = RunningNode { stats, stop, thread: Some(thread), topics, metrics_addr: None };
     match ready_rx.recv() {
-        Ok(()) => Ok(node),
+        Ok(r) => {
+            node.metrics_addr = r.metrics_addr;
+            Ok(node)
+        }
         Err(_) => {
             node.join_inner()?;
             bail!("the node stopped before it was ready")
@@ -288,6 +368,7 @@ struct Pubs {
     mask: Publisher<Image>,
     probability: Publisher<Image>,
     overlay: Option<Publisher<Image>>,
+    grid: Option<Publisher<OccupancyGrid>>,
     _label_info: Publisher<LabelInfo>,
 }
 
@@ -307,7 +388,15 @@ impl Pubs {
             stats.warn("publish_failed");
         } else {
             Stats::inc(&stats.published);
+            stats.stage("publish", out.done.elapsed().as_secs_f64() * 1e3);
             stats.latency(out.received.elapsed().as_secs_f64() * 1e3);
+        }
+        if let (Some(p), Some(g)) = (&self.grid, &out.grid) {
+            if p.publish(convert::grid_msg(&out.header, g)).is_err() {
+                stats.warn("publish_failed");
+            } else {
+                Stats::inc(&stats.grids_published);
+            }
         }
         if self.probability.publish(prob).is_err() {
             stats.warn("publish_failed");
@@ -366,6 +455,13 @@ impl Pairing {
     }
 }
 
+/// What [`run`] tells its caller once the topics exist.
+#[derive(Debug, Clone)]
+pub struct Ready {
+    /// Where `/metrics` listens (with `metrics_port`).
+    pub metrics_addr: Option<SocketAddr>,
+}
+
 enum Input {
     Raw(Subscription<Image>),
     Compressed(Subscription<CompressedImage>),
@@ -374,12 +470,14 @@ enum Input {
 const IMAGE: Token = Token(1);
 const DEPTH: Token = Token(2);
 const WAKE: Token = Token(3);
+const CAMERA_INFO: Token = Token(4);
 
 /// Runs the node until `stop` is set: loads one engine per worker, creates the topics, then
 /// receives, labels and publishes; on stop, finishes the frames in flight, publishes them and
 /// leaves the graph (drops the node). `ready` is told once the topics exist.
-pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Option<mpsc::Sender<()>>) -> Result<()> {
+pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Option<mpsc::Sender<Ready>>) -> Result<()> {
     let p = &config.params;
+    check_params(p)?;
     let topics = config.topics();
     let workers = p.workers.max(1);
 
@@ -393,6 +491,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     for i in 0..workers {
         let (slot, out_tx, load_tx, waker, stats, cfg) = (slot.clone(), out_tx.clone(), load_tx.clone(), waker.clone(), stats.clone(), config.clone());
         let keep_rgb = p.overlay;
+        let params = p.clone();
         handles.push(std::thread::Builder::new().name(format!("freespace-ros2-worker-{i}")).spawn(move || {
             let quiet = |_: String| {};
             let mut engine = match Engine::load(&cfg, if i == 0 { &log } else { &quiet }) {
@@ -406,11 +505,56 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                 }
             };
             while let Some(f) = slot.take() {
+                stats.stage("wait", f.decoded.elapsed().as_secs_f64() * 1e3);
+                let t0 = Instant::now();
                 let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f)));
                 match res {
-                    Ok(Ok((mask, probability))) => {
+                    Ok(Ok(Labelling { mask, probability, labelled })) => {
                         Stats::inc(&stats.processed);
-                        let out = Output { header: f.header, mask, probability, rgb: keep_rgb.then_some(f.rgb), received: f.received };
+                        stats.stage("label", t0.elapsed().as_secs_f64() * 1e3);
+                        if let Some(t) = labelled.as_ref().map(|l| l.timings) {
+                            for (stage, ms) in [("resize", t.resize_ms), ("depth", t.depth_ms), ("semantic", t.semantic_ms), ("features", t.features_ms), ("pipeline", t.pipeline_ms), ("upsample", t.upsample_ms)] {
+                                if ms > 0.0 {
+                                    stats.stage(stage, ms);
+                                }
+                            }
+                        }
+                        let grid = if params.grid {
+                            let t0 = Instant::now();
+                            match catch_unwind(AssertUnwindSafe(|| grid_for(&params, &mask, labelled.as_ref(), f.camera.as_ref()))) {
+                                Ok(Ok(g)) => {
+                                    stats.stage("grid", t0.elapsed().as_secs_f64() * 1e3);
+                                    stats.plane(match g.frame.source {
+                                        PlaneSource::FittedMetric => "fitted_metric",
+                                        PlaneSource::FittedRelative => "fitted_relative",
+                                        PlaneSource::Mount => "mount",
+                                    });
+                                    Some(g)
+                                }
+                                Ok(Err(e)) => {
+                                    let n = stats.warn("grid_failed");
+                                    if n <= 3 || n % 100 == 0 {
+                                        log(format!("warning: no grid for frame {}.{:09} ({n} so far): {e:#}", f.header.stamp.sec, f.header.stamp.nanosec));
+                                    }
+                                    None
+                                }
+                                Err(_) => {
+                                    stats.warn("grid_failed");
+                                    None
+                                }
+                            }
+                        } else {
+                            None
+                        };
+                        let out = Output {
+                            header: f.header,
+                            mask,
+                            probability,
+                            rgb: keep_rgb.then_some(f.rgb),
+                            grid,
+                            received: f.received,
+                            done: Instant::now(),
+                        };
                         if out_tx.send(out).is_err() {
                             break;
                         }
@@ -445,6 +589,18 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         }
     }
     log(format!("{workers} worker(s) loaded their models in {:.1} s", t0.elapsed().as_secs_f64()));
+    let metrics = match p.metrics_port {
+        Some(port) => {
+            let m = MetricsServer::start(port, stats.clone(), workers);
+            if m.is_err() {
+                slot.close();
+            }
+            let m = m?;
+            log(format!("Prometheus metrics on http://{}/metrics", m.addr));
+            Some(m)
+        }
+        None => None,
+    };
 
     // The graph.
     let mut dpb = DomainParticipantBuilder::new(config.domain_id);
@@ -473,6 +629,13 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         }
         None => None,
     };
+    let mut info_sub: Option<Subscription<CameraInfo>> = match &topics.camera_info {
+        Some(c) => {
+            let t = topic(&mut node, c, msg::types::CAMERA_INFO, &in_qos)?;
+            Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {c}: {e:?}"))?)
+        }
+        None => None,
+    };
     let out_qos = output_qos();
     let mk = |node: &mut Node, name: &str| -> Result<Publisher<Image>> {
         let t = topic(node, name, msg::types::IMAGE, &out_qos)?;
@@ -489,7 +652,19 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         mask: mk(&mut node, &topics.mask)?,
         probability: mk(&mut node, &topics.probability)?,
         overlay: if p.overlay { Some(mk(&mut node, &topics.overlay)?) } else { None },
+        grid: if p.grid {
+            let t = topic(&mut node, &topics.grid, msg::types::OCCUPANCY_GRID, &out_qos)?;
+            Some(node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {}: {e:?}", topics.grid))?)
+        } else {
+            None
+        },
         _label_info: label_info,
+    };
+    let diagnostics: Option<Publisher<DiagnosticArray>> = if p.diagnostics_period_s > 0.0 {
+        let t = topic(&mut node, &topics.diagnostics, msg::types::DIAGNOSTIC_ARRAY, &out_qos)?;
+        Some(node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {}: {e:?}", topics.diagnostics))?)
+    } else {
+        None
     };
     match &mut input {
         Input::Raw(s) => poll.registry().register(s, IMAGE, Interest::READABLE),
@@ -499,27 +674,38 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     if let Some(s) = depth_sub.as_mut() {
         poll.registry().register(s, DEPTH, Interest::READABLE).context("registering the depth reader")?;
     }
+    if let Some(s) = info_sub.as_mut() {
+        poll.registry().register(s, CAMERA_INFO, Interest::READABLE).context("registering the camera info reader")?;
+    }
+    let fq_name = format!("{}{}{NODE_NAME}", resolver.namespace, if resolver.namespace == "/" { "" } else { "/" });
     log(format!(
-        "domain {}, node {}{}{NODE_NAME}: {} ({}{}) -> {}, {}, {}{}",
+        "domain {}, node {fq_name}: {} ({}{}{}) -> {}, {}, {}{}{}{}",
         config.domain_id,
-        resolver.namespace,
-        if resolver.namespace == "/" { "" } else { "/" },
         topics.image,
         if topics.compressed { "CompressedImage" } else { "Image" },
         topics.depth.as_deref().map(|d| format!(", depth {d}")).unwrap_or_default(),
+        topics.camera_info.as_deref().map(|d| format!(", camera info {d}")).unwrap_or_default(),
         topics.mask,
         topics.probability,
         topics.label_info,
         if p.overlay { format!(", {}", topics.overlay) } else { String::new() },
+        if p.grid { format!(", {}", topics.grid) } else { String::new() },
+        if diagnostics.is_some() { format!(", {}", topics.diagnostics) } else { String::new() },
     ));
+    if topics.camera_info.is_none() {
+        log(format!("no camera_info_topic: intrinsics from the default horizontal field of view ({} degrees)", Intrinsics::DEFAULT_HFOV_DEG));
+    }
     if let Some(r) = ready {
-        let _ = r.send(());
+        let _ = r.send(Ready { metrics_addr: metrics.as_ref().map(|m| m.addr) });
     }
 
     let mut pairing = Pairing { tolerance_ns: (p.sync_tolerance_ms * 1e6) as i64, depths: VecDeque::new(), pending: None };
     let mut events = Events::with_capacity(16);
     let period = (p.stats_period_s > 0.0).then(|| Duration::from_secs_f64(p.stats_period_s));
     let mut last_stats = Instant::now();
+    let diag_period = (p.diagnostics_period_s > 0.0).then(|| Duration::from_secs_f64(p.diagnostics_period_s));
+    let mut last_diag = (Instant::now(), Snapshot::default());
+    let mut camera_info: Option<CameraInfo> = None;
     let mut closing = false;
     let warn = |e: &InputError, what: &str, stamp: &msg::Time| {
         let n = stats.warn(e.kind());
@@ -555,8 +741,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         Ok(Some((m, _))) => {
                             let received = Instant::now();
                             Stats::inc(&stats.received);
-                            match convert::image_to_rgb(&m, p.max_pixels) {
-                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, received }),
+                            let r = convert::image_to_rgb(&m, p.max_pixels);
+                            stats.stage("decode", received.elapsed().as_secs_f64() * 1e3);
+                            match r {
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, received, decoded: Instant::now() }),
                                 Err(e) => warn(&e, "image", &m.header.stamp),
                             }
                         }
@@ -573,8 +761,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         Ok(Some((m, _))) => {
                             let received = Instant::now();
                             Stats::inc(&stats.received);
-                            match convert::compressed_to_rgb(&m, p.max_pixels) {
-                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, received }),
+                            let r = convert::compressed_to_rgb(&m, p.max_pixels);
+                            stats.stage("decode", received.elapsed().as_secs_f64() * 1e3);
+                            match r {
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, received, decoded: Instant::now() }),
                                 Err(e) => warn(&e, "compressed image", &m.header.stamp),
                             }
                         }
@@ -586,6 +776,42 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         }
                     }
                 },
+            }
+            if let Some(s) = &info_sub {
+                loop {
+                    match s.take() {
+                        Ok(Some((m, _))) => {
+                            Stats::inc(&stats.camera_info_received);
+                            let (w, h) = (m.width as usize, m.height as usize);
+                            if convert::camera_info_intrinsics(&m, w.max(1), h.max(1)).is_none() {
+                                let n = stats.warn("bad_camera_info");
+                                if n <= 3 || n % 100 == 0 {
+                                    log(format!("warning: camera info {}.{:09} has no usable intrinsics (k = {:?}, {w}x{h}); the default field of view is used (bad_camera_info #{n})", m.header.stamp.sec, m.header.stamp.nanosec, m.k));
+                                }
+                                camera_info = None;
+                            } else {
+                                camera_info = Some(m);
+                            }
+                        }
+                        Ok(None) => break,
+                        Err(e) => {
+                            stats.warn("bad_message");
+                            log(format!("warning: a camera info message could not be read: {e:?}"));
+                            break;
+                        }
+                    }
+                }
+            }
+            if let Some(info) = &camera_info {
+                for f in frames.iter_mut() {
+                    f.camera = convert::camera_info_intrinsics(info, f.rgb.width(), f.rgb.height());
+                    if f.camera.is_none() {
+                        let n = stats.warn("camera_info_size_mismatch");
+                        if n <= 3 || n % 100 == 0 {
+                            log(format!("warning: camera info is for {}x{}, the image is {}x{} (another aspect ratio): the default field of view is used (#{n})", info.width, info.height, f.rgb.width(), f.rgb.height()));
+                        }
+                    }
+                }
             }
             let mut paired: Vec<Frame> = Vec::new();
             for f in frames {
@@ -638,6 +864,16 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                 log(stats.snapshot().line());
             }
         }
+        if let (Some(period), Some(d)) = (diag_period, &diagnostics) {
+            if last_diag.0.elapsed() >= period {
+                let now = stats.snapshot();
+                let st = diag::status(&fq_name, &now, &last_diag.1, last_diag.0.elapsed().as_secs_f64());
+                if d.publish(diag::array(st)).is_err() {
+                    stats.warn("publish_failed");
+                }
+                last_diag = (Instant::now(), now);
+            }
+        }
         if closing && handles.iter().all(|h| h.is_finished()) {
             for h in handles {
                 let _ = h.join();
@@ -650,8 +886,11 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     }
     log(format!("stopped: {}", stats.snapshot().line()));
     drop(pubs);
+    drop(diagnostics);
     drop(input);
     drop(depth_sub);
+    drop(info_sub);
+    drop(metrics);
     drop(node);
     drop(context);
     Ok(())

@@ -30,6 +30,9 @@ pub struct Params {
     pub compressed: bool,
     /// Registered depth topic (16UC1 mm or 32FC1 m); none: the depth model, if any.
     pub depth_topic: Option<String>,
+    /// `sensor_msgs/CameraInfo` topic of the colour camera (its `k` replaces the default field
+    /// of view); none: the labeller's default field of view.
+    pub camera_info_topic: Option<String>,
     /// Largest stamp difference for pairing a depth frame with an image, milliseconds (default 50).
     pub sync_tolerance_ms: f64,
     /// Node namespace (default `/`).
@@ -50,6 +53,23 @@ pub struct Params {
     pub max_pixels: usize,
     /// Seconds between statistics log lines (default 10; 0: only at exit).
     pub stats_period_s: f64,
+    /// Publish `~/grid` (`nav_msgs/OccupancyGrid`; default true).
+    pub grid: bool,
+    /// Grid cell side, metres (default 0.05).
+    pub grid_resolution: f32,
+    /// Grid extent ahead of the camera, metres (default 5).
+    pub grid_length: f32,
+    /// Grid extent across, centred on the optical axis, metres (default 4).
+    pub grid_width: f32,
+    /// Camera height above the floor, metres (default 0.6): scales a plane fitted on
+    /// monocular (relative) depth, and places the floor when no plane was fitted.
+    pub camera_height: f32,
+    /// Downward pitch of the camera, degrees (default 0), used when no plane was fitted.
+    pub camera_pitch: f32,
+    /// Seconds between `/diagnostics` messages (default 1; 0: none).
+    pub diagnostics_period_s: f64,
+    /// TCP port of the Prometheus `/metrics` listener (every interface); none (default): off.
+    pub metrics_port: Option<u16>,
     /// Pipeline mode: default (geometric), paper, tsutsui.
     pub mode: Option<String>,
     /// k-means clusters.
@@ -78,6 +98,7 @@ impl Default for Params {
             image_topic: "/camera/image_raw".into(),
             compressed: false,
             depth_topic: None,
+            camera_info_topic: None,
             sync_tolerance_ms: 50.0,
             namespace: "/".into(),
             method: Method::Auto,
@@ -88,6 +109,14 @@ impl Default for Params {
             overlay: false,
             max_pixels: 40_000_000,
             stats_period_s: 10.0,
+            grid: true,
+            grid_resolution: 0.05,
+            grid_length: 5.0,
+            grid_width: 4.0,
+            camera_height: 0.6,
+            camera_pitch: 0.0,
+            diagnostics_period_s: 1.0,
+            metrics_port: None,
             mode: None,
             k: None,
             superpixels: None,
@@ -156,6 +185,10 @@ mod tests {
         assert!(p.overlay);
         assert_eq!(p.depth_topic.as_deref(), Some("/cam/depth"));
         assert_eq!(p.max_pixels, 40_000_000);
+        assert!(p.grid && p.metrics_port.is_none());
+        let p = from_yaml("freespace:\n  ros__parameters:\n    grid_resolution: 0.1\n    grid_length: 3.0\n    camera_height: 0.3\n    metrics_port: 9100\n    grid: false\n", "/").unwrap();
+        assert_eq!((p.grid_resolution, p.grid_length, p.grid_width, p.camera_height), (0.1, 3.0, 4.0, 0.3));
+        assert_eq!((p.metrics_port, p.grid), (Some(9100), false));
         let e = from_yaml("freespace:\n  ros__parameters:\n    image_topik: x\n", "/").unwrap_err();
         assert!(format!("{e:#}").contains("image_topik"), "{e:#}");
         assert!(from_yaml("other:\n  ros__parameters: {}\n", "/").is_err());

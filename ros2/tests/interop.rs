@@ -1,16 +1,17 @@
 //! Interoperability with an independent DDS implementation: Eclipse Cyclone DDS (PyPI
-//! `cyclonedds`, driven by tests/ros2_interop.py) publishes `sensor_msgs/Image` frames to the
-//! node and reads `~/mask` and the latched `~/label_info` back, on loopback only, in a domain of
-//! its own. Skipped (with a `SKIP` line) when `cyclonedds` cannot be imported, unless
+//! `cyclonedds`, driven by tests/ros2_interop.py) publishes `sensor_msgs/Image` (and
+//! `CameraInfo`) frames to the node and reads `~/mask`, the latched `~/label_info`, `~/grid`
+//! and `/diagnostics` back, on loopback only, in a domain of its own. Skipped (with a `SKIP` line) when `cyclonedds` cannot be imported, unless
 //! FREESPACE_REQUIRE_ROS2_INTEROP=1.
 
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
 use freespace_core::image::RgbImage;
 use freespace_core::scene::{render, SceneParams};
-use freespace_ros2::node::{self, label_request, NodeConfig};
+use freespace_ros2::node::{self, grid_for, label_request, NodeConfig};
 use freespace_ros2::params::Params;
 use freespace_labeller::label::Labeller;
 use freespace_labeller::policy::labeller_config;
@@ -98,6 +99,51 @@ fn mask_of(result: &Value, sec: i32) -> Option<&Value> {
     result["masks"].as_array().unwrap().iter().find(|m| m["sec"] == sec && m["nanosec"] == 250_000_000)
 }
 
+fn grid_of(result: &Value, sec: i32) -> Option<&Value> {
+    result["grids"].as_array().unwrap().iter().find(|m| m["sec"] == sec && m["nanosec"] == 250_000_000)
+}
+
+/// A received OccupancyGrid's header and info as configured: the input's stamp and frame, the
+/// default 0.05 m cells over 5 m × 4 m (100 × 80), only −1/0/100, and some free cells.
+fn check_grid(g: &Value, sec: i32, frame_id: &str) {
+    assert_eq!(g["frame_id"], frame_id);
+    assert_eq!(g["map_load_time"], json!([sec, 250_000_000]));
+    assert!((g["resolution"].as_f64().unwrap() - 0.05).abs() < 1e-6, "{g}");
+    assert_eq!((g["width"].as_u64(), g["height"].as_u64(), g["len"].as_u64()), (Some(100), Some(80), Some(8000)), "{g}");
+    let counts = g["counts"].as_object().unwrap();
+    assert!(counts.keys().all(|k| ["-1", "0", "100"].contains(&k.as_str())), "values other than -1, 0, 100: {g}");
+    assert!(counts.get("0").and_then(|v| v.as_u64()).unwrap_or(0) > 0, "no free cell for a frame with floor in view: {g}");
+    let q: Vec<f64> = g["orientation"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-4, "not a unit quaternion: {g}");
+}
+
+/// The last DiagnosticArray received: one status named after the node, with the counters.
+fn last_status(result: &Value) -> &Value {
+    let diags = result["diagnostics"].as_array().unwrap();
+    let last = diags.last().unwrap_or_else(|| panic!("no /diagnostics received: {result}"));
+    let st = &last["status"][0];
+    assert!(st["name"].as_str().unwrap().starts_with("/freespace:"), "{st}");
+    assert_eq!(st["hardware_id"], "freespace");
+    for key in ["received", "processed", "published", "dropped_busy", "dropped_no_depth_match", "warnings", "latency.total.p50_ms", "latency.label.p95_ms"] {
+        assert!(st["values"].get(key).is_some(), "no {key} in {st}");
+    }
+    st
+}
+
+fn counter(status: &Value, key: &str) -> u64 {
+    status["values"][key].as_str().unwrap().parse().unwrap()
+}
+
+/// GET /metrics from the node's listener.
+fn metrics(addr: std::net::SocketAddr) -> String {
+    let mut c = std::net::TcpStream::connect(("127.0.0.1", addr.port())).unwrap();
+    c.write_all(b"GET /metrics HTTP/1.1\r\nHost: localhost\r\n\r\n").unwrap();
+    let mut s = String::new();
+    c.read_to_string(&mut s).unwrap();
+    assert!(s.starts_with("HTTP/1.1 200 OK"), "{s}");
+    s
+}
+
 fn check_label_info(result: &Value) {
     let infos = result["label_info"].as_array().unwrap();
     assert!(!infos.is_empty(), "no LabelInfo received (transient local)");
@@ -129,16 +175,19 @@ fn masks_over_cyclonedds_equal_freespace_label() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let models = models_dir(tmp.path());
-    let params = Params::default();
+    let params = Params { metrics_port: Some(0), ..Params::default() };
     let (w, h) = (640, 480);
     let frames: Vec<RgbImage> = (0..3).map(|seed| render(&SceneParams { width: w, height: h, seed, ..Default::default() }).rgb).collect();
 
     // What `freespace label` gives for these frames: the same policy request and labeller.
     let resolved = labeller_config(&models, &label_request(&params).unwrap()).unwrap();
     let mut labeller = Labeller::from_models_dir(&models, resolved.config).unwrap();
-    let expected: Vec<Vec<u8>> = frames
+    let labelled: Vec<_> = frames.iter().map(|f| labeller.label(f, None).unwrap()).collect();
+    let expected: Vec<Vec<u8>> = labelled.iter().map(|l| l.mask.as_slice().iter().map(|&b| b as u8).collect()).collect();
+    // And the grid the node makes of each (same function, same labeller output).
+    let expected_grids: Vec<Vec<u8>> = labelled
         .iter()
-        .map(|f| labeller.label(f, None).unwrap().mask.as_slice().iter().map(|&b| b as u8).collect())
+        .map(|l| grid_for(&params, &l.mask, Some(l), None).unwrap().cells.iter().map(|&c| c as u8).collect())
         .collect();
     drop(labeller);
 
@@ -157,9 +206,11 @@ fn masks_over_cyclonedds_equal_freespace_label() {
     let result = run_script(
         tmp.path(),
         &json!({"domain": domain(0), "timeout_s": 60, "mask_topic": "/freespace/mask",
-                "label_info_topic": "/freespace/label_info", "steps": steps}),
+                "label_info_topic": "/freespace/label_info", "grid_topic": "/freespace/grid",
+                "diagnostics_topic": "/diagnostics", "linger_s": 2.5, "steps": steps}),
     );
     let stats = running.stats();
+    let prometheus = metrics(running.metrics_addr.expect("metrics_port 0 gives an address"));
     running.stop().unwrap();
     eprintln!("node: {}", stats.line());
     for (i, want) in expected.iter().enumerate() {
@@ -172,8 +223,26 @@ fn masks_over_cyclonedds_equal_freespace_label() {
         assert!(got == *want, "frame {i}: the mask over DDS differs from freespace label's ({} of {} pixels)", got.iter().zip(want).filter(|(a, b)| a != b).count(), want.len());
         let free = want.iter().filter(|&&v| v == 1).count();
         assert!(free > 0 && free < want.len(), "frame {i}: a degenerate mask ({free} free pixels) proves little");
+        let g = grid_of(&result, sec).unwrap_or_else(|| panic!("no grid stamped {sec}.25 received: {result}"));
+        check_grid(g, sec, &format!("camera_{i}"));
+        let cells = std::fs::read(g["file"].as_str().unwrap()).unwrap();
+        assert!(cells == expected_grids[i], "frame {i}: the grid over DDS differs from grid_for on the labeller's output");
     }
     check_label_info(&result);
+    let st = last_status(&result);
+    assert!(st["level"] == 0 || st["level"] == 1, "{st}");
+    assert!(counter(st, "processed") >= 3 && counter(st, "published") >= 3 && counter(st, "received") >= 3, "{st}");
+    assert_eq!(counter(st, "warnings"), 0, "{st}");
+    for line in [
+        format!("freespace_ros2_masks_published_total {}", stats.published),
+        format!("freespace_ros2_grids_published_total {}", stats.grids_published),
+        format!("freespace_ros2_images_received_total {}", stats.received),
+        format!("freespace_ros2_frames_dropped_total{{reason=\"busy\"}} {}", stats.dropped_busy),
+    ] {
+        assert!(prometheus.lines().any(|l| l == line), "no '{line}' in /metrics:\n{prometheus}");
+    }
+    assert!(prometheus.contains("freespace_stage_duration_seconds_count{stage=\"label\"}"), "{prometheus}");
+    assert!(stats.published >= 3 && stats.grids_published >= 3, "{stats:?}");
     assert_eq!(stats.warnings.values().sum::<u64>(), 0, "{stats:?}");
 }
 
@@ -200,17 +269,23 @@ fn bad_input_is_counted_and_the_next_frame_processed() {
 
     let img = "/camera/image_raw";
     let dep = "/camera/depth/image_raw";
+    let cinfo = "/camera/camera_info";
+    let k = scene.intrinsics;
+    // ROS puts pixel centres at integers: cx = this crate's cx − 0.5.
+    let good_k = json!([k.fx_px, 0, k.cx_px - 0.5, 0, k.fy_px, k.cy_px - 0.5, 0, 0, 1]);
+    let info = |sec: i32, kk: &Value| json!({"topic": cinfo, "kind": "camera_info", "width": w, "height": h, "k": kk, "sec": sec, "nanosec": 0, "frame_id": "cam"});
     let good = |sec: i32| {
-        json!({"messages": [raw_image(dep, &depth, w, h, "16UC1", w * 2, sec, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, sec, "cam")],
+        json!({"messages": [info(sec, &good_k), raw_image(dep, &depth, w, h, "16UC1", w * 2, sec, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, sec, "cam")],
                "await": {"sec": sec, "nanosec": 250_000_000}})
     };
     let bad = |m: Value| json!({"messages": [m.clone(), m.clone(), m], "gap_s": 0.05});
     let d = domain(1);
-    let params = Params { depth_topic: Some(dep.into()), ..Params::default() };
+    let params = Params { depth_topic: Some(dep.into()), camera_info_topic: Some(cinfo.into()), ..Params::default() };
     let running = node::start(config(&models, d, params)).unwrap();
     let result = run_script(
         tmp.path(),
         &json!({"domain": d, "timeout_s": 60, "mask_topic": "/freespace/mask", "label_info_topic": "/freespace/label_info",
+                "grid_topic": "/freespace/grid", "diagnostics_topic": "/diagnostics", "linger_s": 1.5,
                 "steps": [
                     good(100),
                     bad(raw_image(img, &rgb, w, h / 2, "yuv9", w * 2, 101, "cam")),
@@ -220,6 +295,8 @@ fn bad_input_is_counted_and_the_next_frame_processed() {
                     bad(raw_image(img, &short, 20000, 20000, "rgb8", 60000, 105, "cam")),
                     bad(raw_image(dep, &short, w, h, "16UC1", w * 2, 106, "depth")),
                     {"messages": [raw_image(dep, &small_depth, 32, 32, "16UC1", 64, 107, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, 107, "cam")], "gap_s": 0.1},
+                    bad(info(108, &json!([0, 0, 0, 0, 0, 0, 0, 0, 0]))),
+                    bad(info(109, &json!([f64::MAX, 0, 1e30, 0, -5.0, 0, 0, 0, 1]))),
                     good(110),
                 ]}),
     );
@@ -232,9 +309,23 @@ fn bad_input_is_counted_and_the_next_frame_processed() {
         assert!(stats.warnings_of(kind) >= 1, "no {kind} warning counted: {stats:?}");
     }
     assert!(stats.warnings_of("bad_layout") >= 2, "step and data-length mismatches: {stats:?}");
+    assert!(stats.warnings_of("bad_camera_info") >= 2, "uncalibrated and absurd CameraInfo: {stats:?}");
+    assert!(stats.camera_info_received >= 4, "{stats:?}");
+    // Sensor depth: the grid lies on the plane the labeller fitted on it, in metres.
+    for sec in [100, 110] {
+        check_grid(grid_of(&result, sec).unwrap_or_else(|| panic!("no grid for good frame {sec}: {result}")), sec, "cam");
+    }
+    assert!(stats.planes.get("fitted_metric").copied().unwrap_or(0) >= 1, "{stats:?}");
+    // Diagnostics said so: WARN in a period with rejected frames, the counts by kind.
+    let diags = result["diagnostics"].as_array().unwrap();
+    assert!(diags.iter().any(|d| d["status"][0]["level"] == 1), "no WARN status after bad frames: {diags:?}");
+    let st = last_status(&result);
+    assert_eq!(counter(st, "warnings"), stats.warnings_total(), "{st} vs {stats:?}");
+    assert!(counter(st, "warnings.bad_encoding") >= 1 && counter(st, "warnings.bad_camera_info") >= 2, "{st}");
     assert!(stats.warnings_of("bad_size") >= 2, "zero-size and huge: {stats:?}");
     for sec in 101..=107 {
         assert!(mask_of(&result, sec).is_none(), "a mask was published for bad frame {sec}");
+        assert!(grid_of(&result, sec).is_none(), "a grid was published for bad frame {sec}");
     }
     check_label_info(&result);
 

@@ -12,7 +12,11 @@ The plan (written by the Rust test) lists topics and steps. A step publishes mes
 with `"await": i` republishes every 0.5 s until the mask stamped like good frame i arrives (best
 effort input may lose the first frames before discovery completes). The run fails after the
 plan's `timeout_s`. Received masks are written raw (`data` bytes) with their headers; the
-latched LabelInfo is read by a transient-local reader.
+latched LabelInfo is read by a transient-local reader. With `grid_topic` the occupancy grids are
+read too (header, info, value counts, `data` written as signed bytes); with `diagnostics_topic`
+every DiagnosticArray (the last 50), and the script listens `linger_s` more at the end so the
+periodic diagnostics catch up with the last frame. A message of kind `camera_info` publishes a
+`sensor_msgs/CameraInfo` (`k` from the plan).
 """
 
 import argparse
@@ -46,7 +50,7 @@ def main():
     from cyclonedds.core import Policy, Qos
     from cyclonedds.domain import DomainParticipant
     from cyclonedds.idl import IdlStruct
-    from cyclonedds.idl.types import float32, int32, sequence, uint8, uint16, uint32
+    from cyclonedds.idl.types import array, float32, float64, int8, int32, sequence, uint8, uint16, uint32
     from cyclonedds.pub import DataWriter
     from cyclonedds.sub import DataReader
     from cyclonedds.topic import Topic
@@ -90,6 +94,78 @@ def main():
         class_map: sequence[VisionClass] = field(default_factory=list)
         threshold: float32 = 0.0
 
+    @dataclass
+    class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
+        x: float64 = 0.0
+        y: float64 = 0.0
+        z: float64 = 0.0
+
+    @dataclass
+    class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
+        x: float64 = 0.0
+        y: float64 = 0.0
+        z: float64 = 0.0
+        w: float64 = 1.0
+
+    @dataclass
+    class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
+        position: Point = field(default_factory=Point)
+        orientation: Quaternion = field(default_factory=Quaternion)
+
+    @dataclass
+    class MapMetaData(IdlStruct, typename="nav_msgs::msg::dds_::MapMetaData_"):
+        map_load_time: Time = field(default_factory=Time)
+        resolution: float32 = 0.0
+        width: uint32 = 0
+        height: uint32 = 0
+        origin: Pose = field(default_factory=Pose)
+
+    @dataclass
+    class OccupancyGrid(IdlStruct, typename="nav_msgs::msg::dds_::OccupancyGrid_"):
+        header: Header = field(default_factory=Header)
+        info: MapMetaData = field(default_factory=MapMetaData)
+        data: sequence[int8] = field(default_factory=list)
+
+    @dataclass
+    class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
+        key: str = ""
+        value: str = ""
+
+    @dataclass
+    class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
+        level: uint8 = 0
+        name: str = ""
+        message: str = ""
+        hardware_id: str = ""
+        values: sequence[KeyValue] = field(default_factory=list)
+
+    @dataclass
+    class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
+        header: Header = field(default_factory=Header)
+        status: sequence[DiagnosticStatus] = field(default_factory=list)
+
+    @dataclass
+    class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
+        x_offset: uint32 = 0
+        y_offset: uint32 = 0
+        height: uint32 = 0
+        width: uint32 = 0
+        do_rectify: bool = False
+
+    @dataclass
+    class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
+        header: Header = field(default_factory=Header)
+        height: uint32 = 0
+        width: uint32 = 0
+        distortion_model: str = ""
+        d: sequence[float64] = field(default_factory=list)
+        k: array[float64, 9] = field(default_factory=lambda: [0.0] * 9)
+        r: array[float64, 9] = field(default_factory=lambda: [0.0] * 9)
+        p: array[float64, 12] = field(default_factory=lambda: [0.0] * 12)
+        binning_x: uint32 = 0
+        binning_y: uint32 = 0
+        roi: RegionOfInterest = field(default_factory=RegionOfInterest)
+
     plan = json.load(open(a.plan or a.stream))
     dp = DomainParticipant(plan["domain"])
     best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.Durability.Volatile)
@@ -132,12 +208,16 @@ def main():
 
     def writer(topic, kind):
         if topic not in writers:
-            t = Topic(dp, dds(topic), CompressedImage if kind == "compressed" else Image)
+            ty = {"compressed": CompressedImage, "camera_info": CameraInfo}.get(kind, Image)
+            t = Topic(dp, dds(topic), ty)
             writers[topic] = DataWriter(dp, t, qos=best_effort)
         return writers[topic]
 
     mask_reader = DataReader(dp, Topic(dp, dds(plan["mask_topic"]), Image), qos=reliable)
     info_reader = DataReader(dp, Topic(dp, dds(plan["label_info_topic"]), LabelInfo), qos=latched)
+    grid_reader = DataReader(dp, Topic(dp, dds(plan["grid_topic"]), OccupancyGrid), qos=reliable) if plan.get("grid_topic") else None
+    diag_reader = (DataReader(dp, Topic(dp, dds(plan["diagnostics_topic"]), DiagnosticArray), qos=reliable)
+                   if plan.get("diagnostics_topic") else None)
 
     def message(m):
         h = Header(stamp=Time(sec=m["sec"], nanosec=m["nanosec"]), frame_id=m.get("frame_id", ""))
@@ -146,11 +226,17 @@ def main():
             data = data[: m["truncate"]]
         if m["kind"] == "compressed":
             return CompressedImage(header=h, format=m.get("format", "jpeg"), data=data)
+        if m["kind"] == "camera_info":
+            return CameraInfo(header=h, height=m["height"], width=m["width"], distortion_model="plumb_bob",
+                              d=[0.0] * 5, k=[float(v) for v in m["k"]], r=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+                              p=[float(m["k"][i // 4 * 3 + i % 4]) if i % 4 < 3 else 0.0 for i in range(12)])
         return Image(header=h, height=m["height"], width=m["width"], encoding=m["encoding"],
                      is_bigendian=0, step=m["step"], data=data)
 
     masks = {}
     label_infos = []
+    grids = {}
+    diagnostics = []
 
     def drain():
         for s in mask_reader.take(N=100):
@@ -167,6 +253,25 @@ def main():
             label_infos.append({"sec": s.header.stamp.sec, "frame_id": s.header.frame_id,
                                 "class_map": [[c.class_id, c.class_name] for c in s.class_map],
                                 "threshold": s.threshold})
+        for s in (grid_reader.take(N=100) if grid_reader else []):
+            key = (s.header.stamp.sec, s.header.stamp.nanosec)
+            if key not in grids:
+                path = os.path.join(a.out, f"grid_{len(grids)}.bin")
+                values = list(s.data)
+                with open(path, "wb") as f:
+                    f.write(bytes(v & 0xFF for v in values))
+                i, o, q = s.info, s.info.origin.position, s.info.origin.orientation
+                grids[key] = {"sec": key[0], "nanosec": key[1], "frame_id": s.header.frame_id,
+                              "map_load_time": [i.map_load_time.sec, i.map_load_time.nanosec],
+                              "resolution": i.resolution, "width": i.width, "height": i.height,
+                              "origin": [o.x, o.y, o.z], "orientation": [q.x, q.y, q.z, q.w],
+                              "len": len(values), "counts": {str(v): values.count(v) for v in sorted(set(values))},
+                              "file": path}
+        for s in (diag_reader.take(N=100) if diag_reader else []):
+            diagnostics.append({"sec": s.header.stamp.sec, "status": [
+                {"level": st.level, "name": st.name, "message": st.message, "hardware_id": st.hardware_id,
+                 "values": {kv.key: kv.value for kv in st.values}} for st in s.status]})
+            del diagnostics[:-50]
 
     deadline = time.time() + plan["timeout_s"]
     for step in plan["steps"]:
@@ -195,8 +300,13 @@ def main():
     while not label_infos and time.time() < t_end:
         drain()
         time.sleep(0.05)
+    t_end = time.time() + plan.get("linger_s", 0.0)
+    while time.time() < t_end:
+        drain()
+        time.sleep(0.05)
     drain()
-    json.dump({"masks": list(masks.values()), "label_info": label_infos},
+    json.dump({"masks": list(masks.values()), "label_info": label_infos, "grids": list(grids.values()),
+               "diagnostics": diagnostics},
               open(os.path.join(a.out, "result.json"), "w"), indent=1)
 
 
