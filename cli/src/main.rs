@@ -35,8 +35,8 @@ enum Command {
     SelfTrain(self_train::SelfTrainArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(serve::ServeArgs),
-    /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability
-    /// and a latched LabelInfo out (see ros2/README.md).
+    /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability,
+    /// a latched LabelInfo, a ground occupancy grid and /diagnostics out (see ros2/README.md).
     Ros2(freespace_ros2::cli::Ros2Args),
     /// Model provisioning and checks.
     Models {
