@@ -324,7 +324,7 @@ impl GroundGrid {
         let i = ((x - self.corner[0]) / self.resolution_m).floor();
         let j = ((y - self.corner[1]) / self.resolution_m).floor();
         (i >= 0.0 && j >= 0.0 && (i as usize) < self.columns && (j as usize) < self.rows)
-            .then(|| (i as usize, j as usize))
+            .then_some((i as usize, j as usize))
     }
 
     /// The value of the cell holding ground point `(x, y)`, if inside.

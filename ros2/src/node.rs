@@ -337,6 +337,11 @@ pub fn start(config: NodeConfig) -> Result<RunningNode> {
     }
 }
 
+/// Every warning is counted; the first three of a kind and then every 100th are logged.
+fn worth_logging(n: u64) -> bool {
+    n <= 3 || n.is_multiple_of(100)
+}
+
 fn log(line: String) {
     eprintln!("freespace ros2: {line}");
 }
@@ -533,7 +538,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                                 }
                                 Ok(Err(e)) => {
                                     let n = stats.warn("grid_failed");
-                                    if n <= 3 || n % 100 == 0 {
+                                    if worth_logging(n) {
                                         log(format!("warning: no grid for frame {}.{:09} ({n} so far): {e:#}", f.header.stamp.sec, f.header.stamp.nanosec));
                                     }
                                     None
@@ -710,7 +715,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     let warn = |e: &InputError, what: &str, stamp: &msg::Time| {
         let n = stats.warn(e.kind());
         // Every warning is counted; the first few of each kind and then every 100th are logged.
-        if n <= 3 || n % 100 == 0 {
+        if worth_logging(n) {
             log(format!("warning: {what} {}.{:09} rejected ({} #{n}): {e}", stamp.sec, stamp.nanosec, e.kind()));
         }
     };
@@ -785,7 +790,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                             let (w, h) = (m.width as usize, m.height as usize);
                             if convert::camera_info_intrinsics(&m, w.max(1), h.max(1)).is_none() {
                                 let n = stats.warn("bad_camera_info");
-                                if n <= 3 || n % 100 == 0 {
+                                if worth_logging(n) {
                                     log(format!("warning: camera info {}.{:09} has no usable intrinsics (k = {:?}, {w}x{h}); the default field of view is used (bad_camera_info #{n})", m.header.stamp.sec, m.header.stamp.nanosec, m.k));
                                 }
                                 camera_info = None;
@@ -807,7 +812,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                     f.camera = convert::camera_info_intrinsics(info, f.rgb.width(), f.rgb.height());
                     if f.camera.is_none() {
                         let n = stats.warn("camera_info_size_mismatch");
-                        if n <= 3 || n % 100 == 0 {
+                        if worth_logging(n) {
                             log(format!("warning: camera info is for {}x{}, the image is {}x{} (another aspect ratio): the default field of view is used (#{n})", info.width, info.height, f.rgb.width(), f.rgb.height()));
                         }
                     }
