@@ -543,6 +543,29 @@ mod tests {
     }
 
     #[test]
+    fn the_fitted_plane_and_the_camera_are_exposed() {
+        // Work size 160 of a 320×240 photo: the plane and intrinsics are the working resolution's.
+        let s = render(&SceneParams { width: 320, height: 240, seed: 3, ..Default::default() });
+        let cfg = LabellerConfig { depth: None, semantic_prior: None, features: None, work_long_side: 160, ..Default::default() };
+        let dir = tempfile::tempdir().unwrap();
+        let mut l = Labeller::from_models_dir(dir.path(), cfg.clone()).unwrap();
+        let default = l.label(&s.rgb, Some(&s.depth)).unwrap();
+        assert_eq!(default.work_size, (160, 120));
+        assert_eq!(default.intrinsics, Intrinsics::from_hfov(160, 120, cfg.hfov_deg));
+        // The scene's own camera (60°, not the default 70°): the plane it fits is the true floor.
+        let cam = l.label_with_camera(&s.rgb, Some(&s.depth), Some(&s.intrinsics)).unwrap();
+        assert_eq!(cam.intrinsics, s.intrinsics.scaled(320, 240, 160, 120));
+        let fit = cam.ground.expect("a plane on sensor depth");
+        let (n, h) = s.floor_plane_camera();
+        assert!(freespace_core::linalg::dot3(fit.plane.normal, n) > 0.99, "{fit:?}");
+        assert!((fit.camera_height_m - h).abs() < 0.05 * h, "{fit:?}");
+        // The default camera is what `label` uses.
+        let same = l.label_with_camera(&s.rgb, Some(&s.depth), Some(&Intrinsics::from_hfov(320, 240, cfg.hfov_deg))).unwrap();
+        assert_eq!(same.mask, default.mask);
+        assert_eq!(same.ground, default.ground);
+    }
+
+    #[test]
     fn missing_models_are_errors_or_degrade() {
         let dir = tempfile::tempdir().unwrap();
         assert!(matches!(
