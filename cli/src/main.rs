@@ -39,8 +39,8 @@ enum Command {
     SelfTrain(self_train::SelfTrainArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(serve::ServeArgs),
-    /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability
-    /// and a latched LabelInfo out (see ros2/README.md).
+    /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability,
+    /// a latched LabelInfo, a ground occupancy grid and /diagnostics out (see ros2/README.md).
     Ros2(freespace_ros2::cli::Ros2Args),
     /// Model provisioning and checks.
     Models {
@@ -54,7 +54,26 @@ enum Command {
     },
 }
 
+/// A closed stdout (`freespace eval … | head -1`) ends the command quietly with status 141, as a
+/// shell reports SIGPIPE, instead of `println!`'s panic and backtrace.
+fn exit_quietly_on_broken_pipe() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| info.payload().downcast_ref::<&str>().copied())
+            .unwrap_or("");
+        if msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        default(info)
+    }));
+}
+
 fn main() -> Result<()> {
+    exit_quietly_on_broken_pipe();
     match Cli::parse().command {
         Command::Label(a) => {
             if !label::label(a)? {

@@ -346,7 +346,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                     let Ok(job) = job else { return };
                     // Labelling and encoding both inside: a panic costs one frame, not the worker.
                     let res = catch_unwind(AssertUnwindSafe(|| -> Result<Vec<(Out, Vec<u8>)>, String> {
-                        let l = engine.run(&job.rgb, job.depth.as_ref()).map_err(|e| format!("{e:#}"))?;
+                        let l = engine.run(&job.rgb, job.depth.as_ref(), None).map_err(|e| format!("{e:#}"))?;
                         let imgs = output_images(&job.header, &l.mask, l.probability.as_deref(), overlay.then_some(&job.rgb));
                         let mut v = vec![(Out::Mask, to_cdr(&imgs.mask)?), (Out::Probability, to_cdr(&imgs.probability)?)];
                         if let Some(o) = &imgs.overlay {

@@ -5,8 +5,8 @@
 use std::path::PathBuf;
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use freespace_core::image::{DepthMap, Mask, RgbImage};
-use freespace_labeller::label::Labeller;
+use freespace_core::image::{DepthMap, Intrinsics, Mask, RgbImage};
+use freespace_labeller::label::{Labelled, Labeller};
 use freespace_labeller::models::{self, SegmenterModel};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
 use freespace_labeller::runtime::SessionConfig;
@@ -60,11 +60,14 @@ pub enum Engine {
 }
 
 /// One frame's result.
-pub struct Labelled {
+pub struct Labelling {
     /// The free-space mask, input size.
     pub mask: Mask,
     /// P(free) per pixel when the method gives one (the segmenter); `None`: the mask is binary.
     pub probability: Option<Vec<f32>>,
+    /// The labeller's full result (depth, ground plane, intrinsics; its `mask` moved out), for
+    /// the node's grid; `None` with a segmenter.
+    pub labelled: Option<Labelled>,
 }
 
 impl Engine {
@@ -104,13 +107,18 @@ impl Engine {
         }
     }
 
-    /// Labels one frame (`depth`: registered sensor depth, used by method `auto`).
-    pub fn run(&mut self, rgb: &RgbImage, depth: Option<&DepthMap>) -> Result<Labelled> {
+    /// Labels one frame (`depth`: registered sensor depth; `camera`: CameraInfo intrinsics,
+    /// else the labeller's default field of view — both used by method `auto`).
+    pub fn run(&mut self, rgb: &RgbImage, depth: Option<&DepthMap>, camera: Option<&Intrinsics>) -> Result<Labelling> {
         match self {
-            Engine::Auto(l) => Ok(Labelled { mask: l.label(rgb, depth)?.mask, probability: None }),
+            Engine::Auto(l) => {
+                let mut out = l.label_with_camera(rgb, depth, camera)?;
+                let mask = std::mem::replace(&mut out.mask, Mask::new(0, 0));
+                Ok(Labelling { mask, probability: None, labelled: Some(out) })
+            }
             Engine::Model(s) => {
                 let seg = s.predict(rgb)?;
-                Ok(Labelled { mask: seg.argmax, probability: Some(seg.probability) })
+                Ok(Labelling { mask: seg.argmax, probability: Some(seg.probability), labelled: None })
             }
         }
     }
