@@ -4,12 +4,15 @@
 //! - [`ops`]: differentiable softmax, layer norm, bilinear upsampling (fixed interpolation
 //!   matrices), depth-wise conv, batch norm: composed from candle ops that have a backward.
 //! - [`segformer`]: the MiT encoder and all-MLP decoder, Hugging Face parameter names.
+//! - [`deeplab`]: DeepLabV3-MobileNetV2 (ADE20K weights read from ONNX by the onnx crate), its
+//!   walkable-ground 2-class head.
 //! - [`data`]: image/mask pairing and validation, augmentation.
 //! - [`trainer`]: SGD with momentum, cross-entropy, validation IoU, checkpoints, resume.
 
 pub use candle_core;
 
 pub mod data;
+pub mod deeplab;
 pub mod head;
 pub mod ops;
 pub mod params;

@@ -1,0 +1,682 @@
+//! DeepLabV3-MobileNetV2 at output stride 8, the network of the TFLite ADE20K model
+//! (`../shared/models/deeplabv3_mnv2_ade20k.onnx`, see MODELS.md), rebuilt in candle so it can be
+//! fine-tuned on free-space masks. Its weights come from that graph (the ONNX side,
+//! `freespace_onnx::deeplab`, dequantises them and maps them to the names here).
+//!
+//! The architecture, as the graph has it (batch norm folded into every convolution's bias by
+//! TFLite; `relu6` = `Clip(0, 6)`):
+//!
+//! - `backbone.conv0`: 3×3 stride 2, 3 → 32, ReLU6;
+//! - 17 inverted-residual blocks `backbone.block{i}` ([`BLOCKS`]): optional 1×1 `expand`
+//!   (ReLU6), 3×3 depth-wise `dw` (stride 1 or 2, dilation 1, 2 or 4, padding = dilation,
+//!   ReLU6), linear 1×1 `project`, residual when shapes match. Output stride 8: the last two
+//!   stride-2 stages run at stride 1 with dilation 2 and 4 (tf2onnx wrote these as
+//!   space-to-batch chains; their extra per-channel `Mul`/`Add` is folded into `dw`);
+//! - `aspp.conv` (1×1 320 → 256, ReLU) and image pooling `aspp.pool` (global mean, 1×1
+//!   320 → 256, ReLU, broadcast), concatenated [pool, conv], `aspp.project` 1×1 512 → 256, ReLU;
+//! - decoder: the ASPP map resized 65 → 129 (bilinear, `align_corners`), concatenated with
+//!   `decoder.low` (1×1 144 → 48, ReLU, on block 2's depth-wise output at stride 4); then
+//!   `decoder.dw0` (3×3 depth-wise 304, ReLU), `decoder.pw0` (1×1 304 → 256, ReLU),
+//!   `decoder.dw1` (3×3 depth-wise 256, ReLU), `decoder.pw1` (1×1 256 → 256, ReLU) = the
+//!   graph's `features`;
+//! - `classifier`: 1×1 256 → 151 ADE20K logits at stride 4.
+//!
+//! The free-space head keeps the 151-class classifier and groups its logits:
+//! `free = logsumexp(z_c, c ∈ free classes)`, `not free = logsumexp(z_c, c ∉ free classes)`.
+//! A 2-way softmax of these is exactly `Σ_{c ∈ free} softmax(z)_c`, the labeller's walkable-ground
+//! prior, so training starts from the prior's probabilities (not an approximation of them, which
+//! a 2-row linear classifier would be: a log-sum-exp of several linear maps is not linear).
+//! The two logits are then resized to the input size (bilinear, `align_corners`, as the graph's
+//! final `Resize`), so the loss and the export see `[B, 2, S, S]`.
+//!
+//! Input: `[B, 3, S, S]` RGB in `[-1, 1]` with `S = 8k + 1` (513, 321, …): the stride-2
+//! convolutions have symmetric padding 1, so `(S − 1)` divisible by 8 keeps every
+//! `align_corners` resize exact (`S → (S−1)/2+1 → … → (S−1)/8+1`).
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::params::{Init, Params};
+use crate::rng::Rng;
+use crate::TrainError;
+
+/// One inverted-residual block: `(input channels, expanded channels (= input when there is
+/// no expand conv), output channels, stride, dilation)`.
+pub type Block = (usize, usize, usize, usize, usize);
+
+/// MobileNetV2's 17 blocks as the DeepLab graph runs them (output stride 8).
+pub const BLOCKS: [Block; 17] = [
+    (32, 32, 16, 1, 1),
+    (16, 96, 24, 2, 1),
+    (24, 144, 24, 1, 1),
+    (24, 144, 32, 2, 1),
+    (32, 192, 32, 1, 1),
+    (32, 192, 32, 1, 1),
+    (32, 192, 64, 1, 1),
+    (64, 384, 64, 1, 2),
+    (64, 384, 64, 1, 2),
+    (64, 384, 64, 1, 2),
+    (64, 384, 96, 1, 2),
+    (96, 576, 96, 1, 2),
+    (96, 576, 96, 1, 2),
+    (96, 576, 160, 1, 2),
+    (160, 960, 160, 1, 4),
+    (160, 960, 160, 1, 4),
+    (160, 960, 320, 1, 4),
+];
+
+/// The block whose depth-wise output feeds the decoder's low-level branch (stride 4).
+pub const LOW_LEVEL_BLOCK: usize = 2;
+
+/// ADE20K classes of the graph's 151 (0 = other).
+pub const NUM_CLASSES: usize = 151;
+
+/// One convolution of the network: name (without `.weight`/`.bias`), output channels, input
+/// channels per group, kernel, stride, dilation, groups.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConvSpec {
+    /// Parameter name prefix, e.g. `backbone.block3.dw`.
+    pub name: String,
+    /// Output channels.
+    pub cout: usize,
+    /// Input channels per group.
+    pub cin: usize,
+    /// Kernel size (1 or 3).
+    pub k: usize,
+    /// Stride.
+    pub stride: usize,
+    /// Dilation (the padding is `dilation · (k − 1) / 2`).
+    pub dilation: usize,
+    /// Groups (`cout` for depth-wise).
+    pub groups: usize,
+}
+
+impl ConvSpec {
+    fn new(name: String, cout: usize, cin: usize, k: usize, stride: usize, dilation: usize, groups: usize) -> Self {
+        Self { name, cout, cin, k, stride, dilation, groups }
+    }
+    /// The weight's shape `[cout, cin, k, k]`.
+    pub fn weight_shape(&self) -> Vec<usize> {
+        vec![self.cout, self.cin, self.k, self.k]
+    }
+}
+
+/// Every convolution in network order (backbone, ASPP, decoder, classifier).
+pub fn convs() -> Vec<ConvSpec> {
+    let mut v = vec![ConvSpec::new("backbone.conv0".into(), 32, 3, 3, 2, 1, 1)];
+    for (i, &(cin, e, cout, s, d)) in BLOCKS.iter().enumerate() {
+        let b = format!("backbone.block{i}");
+        if e != cin {
+            v.push(ConvSpec::new(format!("{b}.expand"), e, cin, 1, 1, 1, 1));
+        }
+        v.push(ConvSpec::new(format!("{b}.dw"), e, 1, 3, s, d, e));
+        v.push(ConvSpec::new(format!("{b}.project"), cout, e, 1, 1, 1, 1));
+    }
+    let low = BLOCKS[LOW_LEVEL_BLOCK].1;
+    v.push(ConvSpec::new("aspp.conv".into(), 256, 320, 1, 1, 1, 1));
+    v.push(ConvSpec::new("aspp.pool".into(), 256, 320, 1, 1, 1, 1));
+    v.push(ConvSpec::new("aspp.project".into(), 256, 512, 1, 1, 1, 1));
+    v.push(ConvSpec::new("decoder.low".into(), 48, low, 1, 1, 1, 1));
+    v.push(ConvSpec::new("decoder.dw0".into(), 304, 1, 3, 1, 1, 304));
+    v.push(ConvSpec::new("decoder.pw0".into(), 256, 304, 1, 1, 1, 1));
+    v.push(ConvSpec::new("decoder.dw1".into(), 256, 1, 3, 1, 1, 256));
+    v.push(ConvSpec::new("decoder.pw1".into(), 256, 256, 1, 1, 1, 1));
+    v.push(ConvSpec::new("classifier".into(), NUM_CLASSES, 256, 1, 1, 1, 1));
+    v
+}
+
+/// What is trained and how the two classes are formed.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DeeplabConfig {
+    /// ADE20K classes (of 151) that are free space (the labeller's walkable-ground set:
+    /// `freespace_labeller::models::manifest::presets::ADE20K_WALKABLE`).
+    pub free_classes: Vec<usize>,
+    /// Backbone blocks before this one (and `conv0` when it is above 0) are frozen: no
+    /// gradient, no backward pass through them (they run on detached weights). ASPP, decoder
+    /// and classifier always train. Default [`DEFAULT_TRAIN_FROM`].
+    pub train_from_block: usize,
+}
+
+/// Default first trainable block: blocks 0–6 (strides 2–8, where the maps are largest and the
+/// backward costs most) are frozen; blocks 7–16 (dilated), ASPP, decoder and classifier train.
+pub const DEFAULT_TRAIN_FROM: usize = 7;
+
+impl DeeplabConfig {
+    /// The walkable-ground classes with the default freezing.
+    pub fn new(free_classes: Vec<usize>) -> Self {
+        Self { free_classes, train_from_block: DEFAULT_TRAIN_FROM }
+    }
+
+    /// Whether parameters of `name` (a [`ConvSpec::name`]) are trained.
+    pub fn trains(&self, name: &str) -> bool {
+        if name == "backbone.conv0" {
+            return self.train_from_block == 0;
+        }
+        match name.strip_prefix("backbone.block") {
+            Some(rest) => rest
+                .split('.')
+                .next()
+                .and_then(|i| i.parse::<usize>().ok())
+                .is_some_and(|i| i >= self.train_from_block),
+            None => true,
+        }
+    }
+
+    /// Checks the class set and the freezing point.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        if self.free_classes.is_empty() || self.free_classes.len() >= NUM_CLASSES {
+            return Err(TrainError::Config(format!(
+                "deeplab: {} free classes; need at least one and fewer than {NUM_CLASSES}",
+                self.free_classes.len()
+            )));
+        }
+        if let Some(c) = self.free_classes.iter().find(|&&c| c >= NUM_CLASSES) {
+            return Err(TrainError::Config(format!("deeplab: free class {c} is not below {NUM_CLASSES}")));
+        }
+        if self.train_from_block > BLOCKS.len() {
+            return Err(TrainError::Config(format!(
+                "deeplab: train_from_block {} > {} blocks",
+                self.train_from_block,
+                BLOCKS.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// Random parameters (Kaiming fan-out weights, zero biases) in the right shapes, trainable
+    /// as [`Self::trains`] says; [`Self::load`] then overwrites them with real weights.
+    pub fn init(&self, seed: u64) -> Result<Params, TrainError> {
+        self.validate()?;
+        let mut rng = Rng::new(seed);
+        let mut p = Params::new();
+        for c in convs() {
+            let t = self.trains(&c.name);
+            let fan_out = c.cout / c.groups * c.k * c.k;
+            p.add(&format!("{}.weight", c.name), &c.weight_shape(), Init::KaimingFanOut(fan_out.max(1)), &mut rng, t)?;
+            p.add(&format!("{}.bias", c.name), &[c.cout], Init::Zeros, &mut rng, t)?;
+        }
+        Ok(p)
+    }
+
+    /// Parameters from named tensors (e.g. `freespace_onnx::deeplab::read_weights`): every
+    /// weight and bias must be there with its shape.
+    pub fn load(&self, tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Result<Params, TrainError> {
+        let p = self.init(0)?;
+        for (n, v) in p.iter() {
+            let (_, s, d) = tensors
+                .iter()
+                .find(|(k, _, _)| k == n)
+                .ok_or_else(|| TrainError::MissingParam(n.clone()))?;
+            if s.as_slice() != v.dims() {
+                return Err(TrainError::Checkpoint(format!("{n}: shape {s:?}, the network needs {:?}", v.dims())));
+            }
+            v.set(&Tensor::from_vec(d.clone(), s.as_slice(), &Device::Cpu)?)?;
+        }
+        Ok(p)
+    }
+}
+
+/// Checks an input size: `S = 8k + 1`, at least 33.
+pub fn check_size(size: usize) -> Result<(), TrainError> {
+    if size < 33 || (size - 1) % 8 != 0 {
+        return Err(TrainError::Config(format!(
+            "deeplab input size must be 8k + 1 and at least 33 (e.g. 321, 385, 513); got {size}"
+        )));
+    }
+    Ok(())
+}
+
+/// The logit grid of an input of `size`: `(size − 1) / 4 + 1` (129 for 513).
+pub fn logit_size(size: usize) -> usize {
+    (size - 1) / 4 + 1
+}
+
+fn weights(p: &Params, name: &str, trained: bool) -> Result<(Tensor, Tensor), TrainError> {
+    let w = p.get(&format!("{name}.weight"))?;
+    let b = p.get(&format!("{name}.bias"))?;
+    Ok(if trained { (w.clone(), b.clone()) } else { (w.detach(), b.detach()) })
+}
+
+/// Every `s`-th element of dimension `dim` starting at 0, `n` of them (differentiable: a
+/// narrow, zero pad, reshape and narrow).
+fn subsample(x: &Tensor, dim: usize, s: usize, n: usize) -> candle_core::Result<Tensor> {
+    if s == 1 {
+        return x.narrow(dim, 0, n);
+    }
+    let len = s * (n - 1) + 1;
+    let t = x.narrow(dim, 0, len)?.pad_with_zeros(dim, 0, s - 1)?;
+    let mut shape = t.dims().to_vec();
+    shape[dim] = n;
+    shape.insert(dim + 1, s);
+    t.reshape(shape)?.narrow(dim + 1, 0, 1)?.squeeze(dim + 1)
+}
+
+/// The `k·k` shifted (and strided) copies of `x` `[A, C, H, W]` padded by `d·(k−1)/2`, each
+/// `[A, C, ho, wo]`, in kernel row-major order.
+fn shifts(x: &Tensor, k: usize, s: usize, d: usize) -> candle_core::Result<(Vec<Tensor>, usize, usize)> {
+    let (_, _, h, w) = x.dims4()?;
+    let pad = d * (k - 1) / 2;
+    let xp = x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?;
+    let ho = (h + 2 * pad - d * (k - 1) - 1) / s + 1;
+    let wo = (w + 2 * pad - d * (k - 1) - 1) / s + 1;
+    let mut out = Vec::with_capacity(k * k);
+    for ky in 0..k {
+        for kx in 0..k {
+            let t = xp.narrow(2, ky * d, s * (ho - 1) + 1)?.narrow(3, kx * d, s * (wo - 1) + 1)?;
+            let t = subsample(&subsample(&t, 2, s, ho)?, 3, s, wo)?;
+            out.push(t);
+        }
+    }
+    Ok((out, ho, wo))
+}
+
+/// Depth-wise `k×k` convolution (stride `s`, dilation `d`, padding `d·(k−1)/2`) of `[B, C, H, W]`
+/// with `w` `[C, 1, k, k]`: the shifted copies stacked to `[C, k², B·ho·wo]` and contracted in one
+/// batched matmul (see `ops::depthwise3x3`).
+pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> candle_core::Result<Tensor> {
+    let (bsz, c, _, _) = x.dims4()?;
+    let k = w.dim(3)?;
+    let xt = x.transpose(0, 1)?.contiguous()?; // [C, B, H, W]
+    let (sh, ho, wo) = shifts(&xt, k, s, d)?;
+    let n = bsz * ho * wo;
+    let parts: Vec<Tensor> = sh
+        .iter()
+        .map(|t| t.contiguous()?.reshape((c, 1, n)))
+        .collect::<candle_core::Result<_>>()?;
+    let st = Tensor::cat(&parts, 1)?; // [C, k², N]
+    let y = w.reshape((c, 1, k * k))?.matmul(&st)?.reshape((c, n))?;
+    let y = y.broadcast_add(&b.reshape((c, 1))?)?;
+    y.reshape((c, bsz, ho, wo))?.transpose(0, 1)?.contiguous()
+}
+
+/// Full `k×k` convolution (groups 1) as im2col: shifted copies `[B, Cin·k², N]` times `w`
+/// `[Cout, Cin·k²]` (columns in the weight's `(cin, ky, kx)` order).
+pub fn conv_full(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> candle_core::Result<Tensor> {
+    let (bsz, cin, _, _) = x.dims4()?;
+    let (cout, _, k, _) = w.dims4()?;
+    let (sh, ho, wo) = shifts(x, k, s, d)?;
+    let n = ho * wo;
+    let parts: Vec<Tensor> = sh
+        .iter()
+        .map(|t| t.contiguous()?.reshape((bsz, cin, 1, n)))
+        .collect::<candle_core::Result<_>>()?;
+    let cols = Tensor::cat(&parts, 2)?.reshape((bsz, cin * k * k, n))?;
+    let wm = w.reshape((1, cout, cin * k * k))?.broadcast_as((bsz, cout, cin * k * k))?.contiguous()?;
+    let y = wm.matmul(&cols)?.broadcast_add(&b.reshape((1, cout, 1))?)?;
+    y.reshape((bsz, cout, ho, wo))
+}
+
+fn conv(x: &Tensor, c: &ConvSpec, p: &Params, trained: bool) -> Result<Tensor, TrainError> {
+    let (w, b) = weights(p, &c.name, trained)?;
+    Ok(if c.k == 1 {
+        crate::ops::conv1x1(x, &w, Some(&b))?
+    } else if c.groups == 1 {
+        conv_full(x, &w, &b, c.stride, c.dilation)?
+    } else {
+        depthwise(x, &w, &b, c.stride, c.dilation)?
+    })
+}
+
+fn relu6(x: &Tensor) -> candle_core::Result<Tensor> {
+    x.clamp(0f32, 6f32)
+}
+
+/// The `[out, in]` matrix of 1-D bilinear interpolation with `align_corners` (source
+/// `o·(n_in−1)/(n_out−1)`, ONNX `Resize` `coordinate_transformation_mode = align_corners`).
+pub fn align_corners_matrix(n_in: usize, n_out: usize) -> Vec<f32> {
+    let mut m = vec![0f32; n_in * n_out];
+    for o in 0..n_out {
+        let src = if n_out > 1 { o as f64 * (n_in - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
+        let i0 = (src.floor() as usize).min(n_in - 1);
+        let i1 = (i0 + 1).min(n_in - 1);
+        let f = (src - i0 as f64) as f32;
+        m[o * n_in + i0] += 1.0 - f;
+        m[o * n_in + i1] += f;
+    }
+    m
+}
+
+/// Bilinear `align_corners` resize of `[B, C, h, w]` to `[B, C, oh, ow]` as two matmuls.
+pub fn resize_align_corners(x: &Tensor, oh: usize, ow: usize) -> candle_core::Result<Tensor> {
+    let (b, c, h, w) = x.dims4()?;
+    if h == oh && w == ow {
+        return Ok(x.clone());
+    }
+    let dev = x.device();
+    let rx = Tensor::from_vec(align_corners_matrix(w, ow), (ow, w), dev)?.to_dtype(x.dtype())?;
+    let ry = Tensor::from_vec(align_corners_matrix(h, oh), (oh, h), dev)?.to_dtype(x.dtype())?;
+    let y = x.reshape((b * c * h, w))?.matmul(&rx.t()?)?;
+    let y = y.reshape((b * c, h, ow))?.transpose(1, 2)?.contiguous()?;
+    let y = y.reshape((b * c * ow, h))?.matmul(&ry.t()?)?;
+    y.reshape((b * c, ow, oh))?.transpose(1, 2)?.contiguous()?.reshape((b, c, oh, ow))
+}
+
+/// What [`forward_parts`] returns.
+pub struct Outputs {
+    /// The graph's `features` `[B, 256, h, w]` (stride 4).
+    pub features: Tensor,
+    /// The 151 ADE20K logits at stride 4, `[B, 151, h, w]`.
+    pub ade_logits: Tensor,
+}
+
+/// Backbone, ASPP, decoder and 151-class classifier on `x` `[B, 3, S, S]` (values in `[-1, 1]`).
+pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outputs, TrainError> {
+    let (_, _, h, w) = x.dims4()?;
+    if h != w {
+        return Err(TrainError::Config(format!("deeplab input must be square, got {h}x{w}")));
+    }
+    check_size(h)?;
+    let specs = convs();
+    let spec = |n: &str| {
+        specs
+            .iter()
+            .find(|c| c.name == n)
+            .ok_or_else(|| TrainError::MissingParam(n.to_string()))
+    };
+    let t0 = cfg.trains("backbone.conv0");
+    let mut y = relu6(&conv(x, spec("backbone.conv0")?, p, t0)?)?;
+    let mut low = None;
+    for (i, &(cin, e, cout, s, _)) in BLOCKS.iter().enumerate() {
+        let b = format!("backbone.block{i}");
+        let t = cfg.trains(&b);
+        let inp = y.clone();
+        let mut z = y;
+        if e != cin {
+            z = relu6(&conv(&z, spec(&format!("{b}.expand"))?, p, t)?)?;
+        }
+        z = relu6(&conv(&z, spec(&format!("{b}.dw"))?, p, t)?)?;
+        if i == LOW_LEVEL_BLOCK {
+            low = Some(z.clone());
+        }
+        z = conv(&z, spec(&format!("{b}.project"))?, p, t)?;
+        y = if s == 1 && cin == cout { (z + inp)? } else { z };
+    }
+    let low = low.ok_or_else(|| TrainError::Config("no low-level block".into()))?;
+    let (_, _, fh, fw) = y.dims4()?;
+    let a = conv(&y, spec("aspp.conv")?, p, true)?.relu()?;
+    let pooled = y.mean_keepdim(2)?.mean_keepdim(3)?;
+    let pool = conv(&pooled, spec("aspp.pool")?, p, true)?.relu()?;
+    let pool = pool.broadcast_as(a.shape())?.contiguous()?;
+    let a = conv(&Tensor::cat(&[&pool, &a], 1)?, spec("aspp.project")?, p, true)?.relu()?;
+    let (_, _, lh, lw) = low.dims4()?;
+    debug_assert!(fh <= lh && fw <= lw);
+    let a = resize_align_corners(&a, lh, lw)?;
+    let l = conv(&low, spec("decoder.low")?, p, true)?.relu()?;
+    let z = Tensor::cat(&[&a, &l], 1)?;
+    let z = conv(&z, spec("decoder.dw0")?, p, true)?.relu()?;
+    let z = conv(&z, spec("decoder.pw0")?, p, true)?.relu()?;
+    let z = conv(&z, spec("decoder.dw1")?, p, true)?.relu()?;
+    let features = conv(&z, spec("decoder.pw1")?, p, true)?.relu()?;
+    let ade_logits = conv(&features, spec("classifier")?, p, true)?;
+    Ok(Outputs { features, ade_logits })
+}
+
+fn log_sum_exp_dim1(x: &Tensor) -> candle_core::Result<Tensor> {
+    let m = x.max_keepdim(1)?.detach();
+    x.broadcast_sub(&m)?.exp()?.sum_keepdim(1)?.log()? + m
+}
+
+/// The free-space logits `[B, 2, h, w]` (class 0 = not free, 1 = free) from 151-class logits:
+/// a log-sum-exp over each class group, so their 2-way softmax is the summed ADE20K
+/// probability of the group.
+pub fn group_logits(cfg: &DeeplabConfig, ade: &Tensor) -> Result<Tensor, TrainError> {
+    let k = ade.dim(1)?;
+    let free: Vec<u32> = cfg.free_classes.iter().map(|&c| c as u32).collect();
+    let other: Vec<u32> = (0..k as u32).filter(|c| !free.contains(c)).collect();
+    let dev = ade.device();
+    let fi = Tensor::from_vec(free.clone(), free.len(), dev)?;
+    let oi = Tensor::from_vec(other.clone(), other.len(), dev)?;
+    let f = log_sum_exp_dim1(&ade.index_select(&fi, 1)?)?;
+    let o = log_sum_exp_dim1(&ade.index_select(&oi, 1)?)?;
+    Ok(Tensor::cat(&[&o, &f], 1)?)
+}
+
+/// Free-space logits `[B, 2, S, S]` at the input size (the grouped logits resized with
+/// `align_corners`, as the graph's final `Resize`).
+pub fn forward(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Tensor, TrainError> {
+    let (_, _, h, w) = x.dims4()?;
+    let o = forward_parts(cfg, p, x)?;
+    let g = group_logits(cfg, &o.ade_logits)?;
+    Ok(resize_align_corners(&g, h, w)?)
+}
+
+/// Free-space probability `[B, h, w]` of 2-class logits (softmax, class 1).
+pub fn free_probability(logits2: &Tensor) -> Result<Tensor, TrainError> {
+    let d = (logits2.narrow(1, 1, 1)? - logits2.narrow(1, 0, 1)?)?;
+    let p = (d.neg()?.exp()? + 1.0)?.recip()?;
+    Ok(p.squeeze(1)?.to_dtype(DType::F32)?)
+}
+
+
+/// Symmetric range (`[0,1]` → `[-1,1]`, i.e. `byte / 127.5 − 1`) in place.
+pub fn symmetric(chw: &mut [f32]) {
+    for v in chw {
+        *v = *v * 2.0 - 1.0;
+    }
+}
+
+/// DeepLab on photos: the [`Task`](crate::trainer::Task) for `--arch deeplabv3-ade`. Views are
+/// letterboxed ([`Fit::Letterbox`](crate::data::Fit): the photo at the top left, long side =
+/// `size`, grey padding whose pixels the loss and the validation IoU skip), as the exported
+/// manifest feeds the model.
+pub struct DeeplabTask<'a> {
+    /// Class grouping and freezing.
+    pub cfg: &'a DeeplabConfig,
+    /// Training samples.
+    pub train: &'a [crate::data::Sample],
+    /// Validation samples.
+    pub val: &'a [crate::data::Sample],
+    /// Square input size (`8k + 1`).
+    pub size: usize,
+    /// Augmentation for training.
+    pub aug: crate::data::Augment,
+}
+
+impl DeeplabTask<'_> {
+    /// Batch input `[B, 3, S, S]` in `[-1, 1]` and target bytes.
+    pub fn input(
+        &self,
+        items: &[&crate::data::Sample],
+        aug: crate::data::Augment,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Vec<u8>), TrainError> {
+        let mut x = Vec::with_capacity(items.len() * 3 * self.size * self.size);
+        let mut m = Vec::with_capacity(items.len() * self.size * self.size);
+        for s in items {
+            let (mut img, t) = crate::data::view(s, self.size, aug, crate::data::Fit::Letterbox, rng);
+            symmetric(&mut img);
+            x.extend(img);
+            m.extend(t);
+        }
+        Ok((Tensor::from_vec(x, (items.len(), 3, self.size, self.size), &Device::Cpu)?, m))
+    }
+}
+
+impl crate::trainer::Task for DeeplabTask<'_> {
+    fn train_len(&self) -> usize {
+        self.train.len()
+    }
+    fn val_len(&self) -> usize {
+        self.val.len()
+    }
+    fn train_batch(&self, p: &Params, idx: &[usize], rng: &mut Rng) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
+        let items: Vec<&crate::data::Sample> = idx.iter().filter_map(|&i| self.train.get(i)).collect();
+        let (x, m) = self.input(&items, self.aug, rng)?;
+        Ok((forward(self.cfg, p, &x)?, m, self.size))
+    }
+    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
+        let s = self.val.get(i).ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
+        let (x, m) = self.input(&[s], crate::data::Augment::NONE, &mut Rng::new(0))?;
+        let logits = forward(self.cfg, p, &x)?;
+        Ok((crate::trainer::predict_mask(&logits, self.size, self.size, 1)?, m))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{Augment, Sample};
+    use crate::trainer::{train, TrainConfig};
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+    }
+
+    fn randn(shape: &[usize], seed: u64) -> Tensor {
+        let mut rng = Rng::new(seed);
+        let n: usize = shape.iter().product();
+        Tensor::from_vec((0..n).map(|_| rng.normal() as f64).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn strided_dilated_convs_match_candle_conv2d() {
+        let x = randn(&[2, 3, 9, 9], 1);
+        for (s, d) in [(1, 1), (2, 1), (1, 2), (1, 4), (2, 2)] {
+            let w = randn(&[3, 1, 3, 3], 2);
+            let b = randn(&[3], 3);
+            let want = x
+                .conv2d(&w, d, s, d, 3)
+                .unwrap()
+                .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
+                .unwrap();
+            let got = depthwise(&x, &w, &b, s, d).unwrap();
+            assert_eq!(got.dims(), want.dims(), "s{s} d{d}");
+            assert!(max_diff(&got, &want) < 1e-12, "dw s{s} d{d}");
+            let wf = randn(&[4, 3, 3, 3], 4);
+            let bf = randn(&[4], 5);
+            let want = x
+                .conv2d(&wf, d, s, d, 1)
+                .unwrap()
+                .broadcast_add(&bf.reshape((1, 4, 1, 1)).unwrap())
+                .unwrap();
+            let got = conv_full(&x, &wf, &bf, s, d).unwrap();
+            assert!(max_diff(&got, &want) < 1e-12, "full s{s} d{d}");
+        }
+    }
+
+    #[test]
+    fn strided_conv_gradients_are_numeric() {
+        // d/dx of sum(conv(x) * r) against central differences (f64).
+        let w = randn(&[2, 1, 3, 3], 7);
+        let b = randn(&[2], 8);
+        let x0 = randn(&[1, 2, 5, 5], 9);
+        let r = randn(&[1, 2, 3, 3], 10);
+        let f = |x: &Tensor| (depthwise(x, &w, &b, 2, 1).unwrap() * &r).unwrap().sum_all().unwrap();
+        let v = candle_core::Var::from_tensor(&x0).unwrap();
+        let g = f(v.as_tensor()).backward().unwrap();
+        let ga: Vec<f64> = g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let xs: Vec<f64> = x0.flatten_all().unwrap().to_vec1().unwrap();
+        for i in 0..xs.len() {
+            let at = |e: f64| {
+                let mut p = xs.clone();
+                p[i] += e;
+                f(&Tensor::from_vec(p, (1, 2, 5, 5), &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
+            };
+            let num = (at(1e-5) - at(-1e-5)) / 2e-5;
+            assert!((num - ga[i]).abs() < 1e-6 * (1.0 + num.abs()), "{i}: {num} vs {}", ga[i]);
+        }
+    }
+
+    #[test]
+    fn align_corners_matches_onnx_rule() {
+        // 2 → 3 with align_corners: the middle sample is the mean of the ends.
+        assert_eq!(align_corners_matrix(2, 3), vec![1.0, 0.0, 0.5, 0.5, 0.0, 1.0]);
+        // 1 → n broadcasts.
+        assert!(align_corners_matrix(1, 4).iter().all(|&v| v == 1.0));
+        let m = align_corners_matrix(65, 129);
+        for r in m.chunks(65) {
+            assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn grouped_logits_give_the_summed_class_probability() {
+        let cfg = DeeplabConfig::new(vec![4, 7, 29]);
+        let z = randn(&[1, NUM_CLASSES, 2, 3], 4).to_dtype(DType::F32).unwrap();
+        let g = group_logits(&cfg, &z).unwrap();
+        let p = free_probability(&g).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let sm = crate::ops::softmax_last(&z.permute((0, 2, 3, 1)).unwrap()).unwrap();
+        let sm = sm.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (px, &pf) in p.iter().enumerate() {
+            let s: f32 = cfg.free_classes.iter().map(|&c| sm[px * NUM_CLASSES + c]).sum();
+            assert!((s - pf).abs() < 1e-6, "{s} vs {pf}");
+        }
+    }
+
+    #[test]
+    fn sizes_and_freezing() {
+        assert!(check_size(513).is_ok() && check_size(321).is_ok() && check_size(33).is_ok());
+        assert!(check_size(512).is_err() && check_size(25).is_err());
+        assert_eq!(logit_size(513), 129);
+        let cfg = DeeplabConfig::new(vec![4]);
+        assert!(!cfg.trains("backbone.conv0") && !cfg.trains("backbone.block6.dw"));
+        assert!(cfg.trains("backbone.block7.expand") && cfg.trains("classifier") && cfg.trains("aspp.pool"));
+        let p = cfg.init(0).unwrap();
+        // The graph's 2,3xx,xxx float weights: every conv weight and bias.
+        assert_eq!(p.iter().count(), 2 * convs().len());
+        assert!(p.count_trainable() < p.iter().map(|(_, v)| v.elem_count()).sum::<usize>());
+    }
+
+    fn toy(n: usize) -> Vec<Sample> {
+        (0..n)
+            .map(|k| {
+                let (w, h) = (40, 30);
+                let rgb = (0..w * h)
+                    .flat_map(|i| {
+                        let v = if i / w >= h / 2 { 220 } else { 30 + (k * 9 % 40) as u8 };
+                        [v, v / 2 + 20, v]
+                    })
+                    .collect();
+                let mask = (0..w * h).map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 }).collect();
+                Sample { stem: format!("s{k}"), rgb, target: mask, width: w, height: h }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn tiny_deeplab_finetune_learns_and_resumes_deterministically() {
+        let mut cfg = DeeplabConfig::new(vec![1, 5]);
+        cfg.train_from_block = 14;
+        let data = toy(4);
+        let task = DeeplabTask { cfg: &cfg, train: &data, val: &data[..2], size: 33, aug: Augment::TRAIN };
+        let dir = tempfile::tempdir().unwrap();
+        let tc = TrainConfig {
+            epochs: 4,
+            batch: 2,
+            lr: 0.02,
+            weight_decay: 5e-4,
+            momentum: 0.9,
+            seed: 5,
+            patience: 0,
+            checkpoint_dir: dir.path().join("a"),
+            arch: "deeplabv3-ade".into(),
+            stop_after: None,
+            min_certainty: 0.0,
+        };
+        // Generated weights (Kaiming), a 33² input.
+        let p = cfg.init(3).unwrap();
+        let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
+        assert!(s.epochs[3].loss < s.epochs[0].loss, "{:?}", s.epochs);
+        let frozen = p.get("backbone.block2.dw.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let fresh = cfg.init(3).unwrap();
+        let orig = fresh.get("backbone.block2.dw.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(frozen, orig, "a frozen block moved");
+        // Two epochs, then resume to four: the same weights as four in one go.
+        let tc2 = TrainConfig { stop_after: Some(2), checkpoint_dir: dir.path().join("b"), ..tc.clone() };
+        let q = cfg.init(3).unwrap();
+        train(&task, &q, &tc2, false, &mut |_| {}).unwrap();
+        let q2 = cfg.init(99).unwrap();
+        let tc3 = TrainConfig { stop_after: None, ..tc2 };
+        let r = train(&task, &q2, &tc3, true, &mut |_| {}).unwrap();
+        assert_eq!(r.epochs.len(), 2);
+        for ((n, _, x), (_, _, y)) in p.to_host().unwrap().iter().zip(&q2.to_host().unwrap()) {
+            assert_eq!(x, y, "{n}");
+        }
+        // Same seed, same losses.
+        let again = cfg.init(3).unwrap();
+        let tc4 = TrainConfig { checkpoint_dir: dir.path().join("c"), ..tc };
+        let s2 = train(&task, &again, &tc4, false, &mut |_| {}).unwrap();
+        for (a, b) in s.epochs.iter().zip(&s2.epochs) {
+            assert_eq!(a.loss, b.loss);
+        }
+    }
+}
