@@ -270,22 +270,215 @@ fn shifts(x: &Tensor, k: usize, s: usize, d: usize) -> candle_core::Result<(Vec<
 }
 
 /// Depth-wise `k×k` convolution (stride `s`, dilation `d`, padding `d·(k−1)/2`) of `[B, C, H, W]`
-/// with `w` `[C, 1, k, k]`: the shifted copies stacked to `[C, k², B·ho·wo]` and contracted in one
-/// batched matmul (see `ops::depthwise3x3`).
+/// with `w` `[C, 1, k, k]` and bias `b` `[C]`: a candle custom op with direct CPU loops for the
+/// forward and the backward (candle's grouped `conv2d` runs one convolution per channel, and the
+/// shifted-copies formulation of `ops::depthwise3x3` allocates `k²` copies in both passes: this
+/// is about 10× faster at DeepLab's sizes and needs no extra memory). f32 and f64.
 pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> candle_core::Result<Tensor> {
-    let (bsz, c, _, _) = x.dims4()?;
     let k = w.dim(3)?;
-    let xt = x.transpose(0, 1)?.contiguous()?; // [C, B, H, W]
-    let (sh, ho, wo) = shifts(&xt, k, s, d)?;
-    let n = bsz * ho * wo;
-    let parts: Vec<Tensor> = sh
-        .iter()
-        .map(|t| t.contiguous()?.reshape((c, 1, n)))
-        .collect::<candle_core::Result<_>>()?;
-    let st = Tensor::cat(&parts, 1)?; // [C, k², N]
-    let y = w.reshape((c, 1, k * k))?.matmul(&st)?.reshape((c, n))?;
-    let y = y.broadcast_add(&b.reshape((c, 1))?)?;
-    y.reshape((c, bsz, ho, wo))?.transpose(0, 1)?.contiguous()
+    let (_, c, _, _) = x.dims4()?;
+    if w.dims() != [c, 1, k, k] || b.dims() != [c] {
+        candle_core::bail!("depthwise: weight {:?} / bias {:?} for {c} channels", w.dims(), b.dims());
+    }
+    let op = DwConv { s, d, pad: d * (k - 1) / 2, k };
+    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, op)
+}
+
+/// The depth-wise convolution op (see [`depthwise`]).
+#[derive(Debug, Clone, Copy)]
+struct DwConv {
+    s: usize,
+    d: usize,
+    pad: usize,
+    k: usize,
+}
+
+/// Geometry of one depth-wise call: input `[b, c, h, w]`, output `ho × wo`.
+#[derive(Debug, Clone, Copy)]
+struct DwGeom {
+    b: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl DwConv {
+    fn geom(&self, dims: &[usize]) -> candle_core::Result<DwGeom> {
+        let [b, c, h, w] = dims else {
+            candle_core::bail!("depthwise: input must be [B,C,H,W], got {dims:?}")
+        };
+        let span = self.d * (self.k - 1) + 1;
+        if h + 2 * self.pad < span || w + 2 * self.pad < span {
+            candle_core::bail!("depthwise: input {h}x{w} smaller than the kernel span {span}");
+        }
+        Ok(DwGeom {
+            b: *b,
+            c: *c,
+            h: *h,
+            w: *w,
+            ho: (h + 2 * self.pad - span) / self.s + 1,
+            wo: (w + 2 * self.pad - span) / self.s + 1,
+        })
+    }
+
+    /// Output columns `ox` whose input column `ox·s + kx·d − pad` is inside `0..w`.
+    fn cols(&self, g: &DwGeom, kx: usize) -> (usize, usize) {
+        let off = (kx * self.d) as isize - self.pad as isize;
+        let s = self.s as isize;
+        let lo = if off >= 0 { 0 } else { ((-off) + s - 1) / s };
+        // ox·s + off ≤ w − 1
+        let hi = ((g.w as isize - 1 - off).div_euclid(s) + 1).clamp(0, g.wo as isize);
+        (lo.min(g.wo as isize) as usize, hi.max(lo) as usize)
+    }
+
+    /// The input row of output row `oy` and kernel row `ky`, if inside the image.
+    fn row(&self, g: &DwGeom, oy: usize, ky: usize) -> Option<usize> {
+        let iy = (oy * self.s + ky * self.d) as isize - self.pad as isize;
+        (iy >= 0 && (iy as usize) < g.h).then_some(iy as usize)
+    }
+
+    fn fwd<T: candle_core::WithDType>(&self, g: &DwGeom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
+        let (k, s, d, pad) = (self.k, self.s, self.d, self.pad);
+        let mut out = vec![T::zero(); g.b * g.c * g.ho * g.wo];
+        for bi in 0..g.b {
+            for ci in 0..g.c {
+                let xo = &x[(bi * g.c + ci) * g.h * g.w..][..g.h * g.w];
+                let oo = &mut out[(bi * g.c + ci) * g.ho * g.wo..][..g.ho * g.wo];
+                oo.iter_mut().for_each(|v| *v = b[ci]);
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let wv = w[(ci * k + ky) * k + kx];
+                        let (lo, hi) = self.cols(g, kx);
+                        for oy in 0..g.ho {
+                            let Some(iy) = self.row(g, oy, ky) else { continue };
+                            let orow = &mut oo[oy * g.wo..(oy + 1) * g.wo];
+                            let xrow = &xo[iy * g.w..(iy + 1) * g.w];
+                            for ox in lo..hi {
+                                orow[ox] += wv * xrow[ox * s + kx * d - pad];
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn bwd_host<T: candle_core::WithDType>(&self, g: &DwGeom, x: &[T], w: &[T], gr: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
+        let (k, s, d, pad) = (self.k, self.s, self.d, self.pad);
+        let mut gx = vec![T::zero(); x.len()];
+        let mut gw = vec![T::zero(); w.len()];
+        let mut gb = vec![T::zero(); g.c];
+        for bi in 0..g.b {
+            for ci in 0..g.c {
+                let xo = &x[(bi * g.c + ci) * g.h * g.w..][..g.h * g.w];
+                let gxo = &mut gx[(bi * g.c + ci) * g.h * g.w..][..g.h * g.w];
+                let go = &gr[(bi * g.c + ci) * g.ho * g.wo..][..g.ho * g.wo];
+                let mut sb = T::zero();
+                for &v in go {
+                    sb += v;
+                }
+                gb[ci] += sb;
+                for ky in 0..k {
+                    for kx in 0..k {
+                        let wi = (ci * k + ky) * k + kx;
+                        let wv = w[wi];
+                        let (lo, hi) = self.cols(g, kx);
+                        let mut sw = T::zero();
+                        for oy in 0..g.ho {
+                            let Some(iy) = self.row(g, oy, ky) else { continue };
+                            let grow = &go[oy * g.wo..(oy + 1) * g.wo];
+                            let xrow = &xo[iy * g.w..(iy + 1) * g.w];
+                            let gxrow = &mut gxo[iy * g.w..(iy + 1) * g.w];
+                            for ox in lo..hi {
+                                let ix = ox * s + kx * d - pad;
+                                sw += grow[ox] * xrow[ix];
+                                gxrow[ix] += grow[ox] * wv;
+                            }
+                        }
+                        gw[wi] += sw;
+                    }
+                }
+            }
+        }
+        (gx, gw, gb)
+    }
+}
+
+fn contiguous_slice<'a, T>(v: &'a [T], l: &candle_core::Layout) -> candle_core::Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("depthwise: non-contiguous input"),
+    }
+}
+
+impl candle_core::CustomOp3 for DwConv {
+    fn name(&self) -> &'static str {
+        "freespace-depthwise"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage as S;
+        let g = self.geom(l1.dims())?;
+        let shape = candle_core::Shape::from((g.b, g.c, g.ho, g.wo));
+        let out = match (s1, s2, s3) {
+            (S::F32(x), S::F32(w), S::F32(b)) => S::F32(self.fwd(
+                &g,
+                contiguous_slice(x, l1)?,
+                contiguous_slice(w, l2)?,
+                contiguous_slice(b, l3)?,
+            )),
+            (S::F64(x), S::F64(w), S::F64(b)) => S::F64(self.fwd(
+                &g,
+                contiguous_slice(x, l1)?,
+                contiguous_slice(w, l2)?,
+                contiguous_slice(b, l3)?,
+            )),
+            _ => candle_core::bail!("depthwise: f32 or f64 inputs of one dtype"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = self.geom(x.dims())?;
+        let dev = x.device();
+        macro_rules! run {
+            ($t:ty) => {{
+                let xv = x.flatten_all()?.to_vec1::<$t>()?;
+                let wv = w.flatten_all()?.to_vec1::<$t>()?;
+                let gv = grad.flatten_all()?.to_vec1::<$t>()?;
+                let (gx, gw, gb) = self.bwd_host(&g, &xv, &wv, &gv);
+                (
+                    Tensor::from_vec(gx, x.shape(), dev)?,
+                    Tensor::from_vec(gw, w.shape(), dev)?,
+                    Tensor::from_vec(gb, b.shape(), dev)?,
+                )
+            }};
+        }
+        let (gx, gw, gb) = match x.dtype() {
+            DType::F32 => run!(f32),
+            DType::F64 => run!(f64),
+            t => candle_core::bail!("depthwise: unsupported dtype {t:?}"),
+        };
+        Ok((Some(gx), Some(gw), Some(gb)))
+    }
 }
 
 /// Full `k×k` convolution (groups 1) as im2col: shifted copies `[B, Cin·k², N]` times `w`
@@ -316,8 +509,39 @@ fn conv(x: &Tensor, c: &ConvSpec, p: &Params, trained: bool) -> Result<Tensor, T
     })
 }
 
+/// `min(max(x, 0), 6)` (the graph's `Clip(0, 6)`), a custom op whose backward is one masked
+/// pass (candle's `clamp` differentiates through `maximum` and `minimum`, several passes).
 fn relu6(x: &Tensor) -> candle_core::Result<Tensor> {
-    x.clamp(0f32, 6f32)
+    x.contiguous()?.apply_op1(Relu6)
+}
+
+struct Relu6;
+
+impl candle_core::CustomOp1 for Relu6 {
+    fn name(&self) -> &'static str {
+        "freespace-relu6"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::CpuStorage as S;
+        let out = match s {
+            S::F32(v) => S::F32(contiguous_slice(v, l)?.iter().map(|&x| x.clamp(0.0, 6.0)).collect()),
+            S::F64(v) => S::F64(contiguous_slice(v, l)?.iter().map(|&x| x.clamp(0.0, 6.0)).collect()),
+            _ => candle_core::bail!("relu6: f32 or f64"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        // The gradient passes where 0 < x < 6 (0 at the kinks, as candle's relu).
+        let xs = x.contiguous()?;
+        let mask = xs.gt(0.0)?.mul(&xs.lt(6.0)?)?.to_dtype(grad.dtype())?;
+        Ok(Some(grad.mul(&mask)?))
+    }
 }
 
 /// The `[out, in]` matrix of 1-D bilinear interpolation with `align_corners` (source
@@ -553,26 +777,40 @@ mod tests {
         }
     }
 
+    /// Central-difference check of every input's gradient of `sum(f(inputs) * r)` (f64).
+    fn check_grads(inputs: &[Tensor], f: &dyn Fn(&[Tensor]) -> Tensor) {
+        let vars: Vec<candle_core::Var> = inputs.iter().map(|t| candle_core::Var::from_tensor(t).unwrap()).collect();
+        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+        let y = f(&ts);
+        let r = randn(y.dims(), 99);
+        let obj = |xs: &[Tensor]| (f(xs) * &r).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        for (i, v) in vars.iter().enumerate() {
+            let ga: Vec<f64> = g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = inputs[i].flatten_all().unwrap().to_vec1().unwrap();
+            for j in 0..base.len() {
+                let at = |e: f64| {
+                    let mut p = base.clone();
+                    p[j] += e;
+                    let mut xs = inputs.to_vec();
+                    xs[i] = Tensor::from_vec(p, inputs[i].dims(), &Device::Cpu).unwrap();
+                    obj(&xs)
+                };
+                let num = (at(1e-5) - at(-1e-5)) / 2e-5;
+                assert!((num - ga[j]).abs() < 1e-6 * (1.0 + num.abs()), "input {i} element {j}: {num} vs {}", ga[j]);
+            }
+        }
+    }
+
     #[test]
-    fn strided_conv_gradients_are_numeric() {
-        // d/dx of sum(conv(x) * r) against central differences (f64).
-        let w = randn(&[2, 1, 3, 3], 7);
-        let b = randn(&[2], 8);
-        let x0 = randn(&[1, 2, 5, 5], 9);
-        let r = randn(&[1, 2, 3, 3], 10);
-        let f = |x: &Tensor| (depthwise(x, &w, &b, 2, 1).unwrap() * &r).unwrap().sum_all().unwrap();
-        let v = candle_core::Var::from_tensor(&x0).unwrap();
-        let g = f(v.as_tensor()).backward().unwrap();
-        let ga: Vec<f64> = g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let xs: Vec<f64> = x0.flatten_all().unwrap().to_vec1().unwrap();
-        for i in 0..xs.len() {
-            let at = |e: f64| {
-                let mut p = xs.clone();
-                p[i] += e;
-                f(&Tensor::from_vec(p, (1, 2, 5, 5), &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
-            };
-            let num = (at(1e-5) - at(-1e-5)) / 2e-5;
-            assert!((num - ga[i]).abs() < 1e-6 * (1.0 + num.abs()), "{i}: {num} vs {}", ga[i]);
+    fn strided_dilated_conv_gradients_are_numeric() {
+        for (s, d) in [(2, 1), (1, 2)] {
+            check_grads(&[randn(&[2, 2, 5, 6], 9), randn(&[2, 1, 3, 3], 7), randn(&[2], 8)], &|t| {
+                depthwise(&t[0], &t[1], &t[2], s, d).unwrap()
+            });
+            check_grads(&[randn(&[1, 2, 5, 5], 3), randn(&[3, 2, 3, 3], 4), randn(&[3], 5)], &|t| {
+                conv_full(&t[0], &t[1], &t[2], s, d).unwrap()
+            });
         }
     }
 
