@@ -7,6 +7,7 @@
 //! `freespace models install` ([`install`]).
 
 pub mod builder;
+pub mod deeplab;
 pub mod efficientnet;
 pub mod export;
 pub mod fixtures;
@@ -768,3 +769,6 @@ mod rewrite_tests;
 
 #[cfg(test)]
 mod quantize_tests;
+
+#[cfg(test)]
+mod deeplab_tests;

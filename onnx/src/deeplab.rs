@@ -1,0 +1,385 @@
+//! The ONNX side of DeepLabV3 fine-tuning (`freespace train --arch deeplabv3-ade`): reads the
+//! weights of `deeplabv3_mnv2_ade20k.onnx` into the named f32 tensors of
+//! [`freespace_train::deeplab`], and exports trained weights by rewriting that same graph, so
+//! ONNX Runtime runs exactly the trained architecture.
+//!
+//! Reading: `DequantizeLinear` weights are folded to float (`(q − zero_point) · scale`, per axis
+//! when the scale is a vector — [`OnnxModel::fold_dequantize_linear`]), tf2onnx's space-to-batch
+//! chains become dilated `Conv`s ([`fold_space_to_batch_convs`]), then each convolution of
+//! [`deeplab::convs`] ([`freespace_train::deeplab::ConvSpec`]) is matched to the graph's `Conv` with the same signature (output/input
+//! channels, kernel, stride, dilation, groups, symmetric padding `dilation·(k−1)/2`), in graph
+//! order among equal signatures. A per-channel `Mul` + `Add` right after a convolution (the
+//! batch norm tf2onnx left unfolded after the dilated depth-wise convs) is folded into its
+//! weight and bias. The ONNX Runtime parity test checks the mapping end to end.
+//!
+//! Export: the same edits, the matched convolutions' initializers replaced by the trained
+//! tensors (new names `trained/<param>`; the folded `Mul`/`Add` removed), the classifier's
+//! 151 logits grouped by `Gather` + `ReduceLogSumExp` into `[not free, free]` at stride 4
+//! (`[1, 2, (S−1)/4+1, (S−1)/4+1]`, manifest `grid = "align_corners"`: the labeller places and
+//! resamples those cells as the graph's final `Resize` did, so the 151 × S² upsampling is not
+//! computed), and the size-dependent constants (input dims, the image-pooling `AveragePool`
+//! kernel, the `Resize` sizes) set for the export size. Works on the original file and on the
+//! `models import`ed one (already float, dilated, final `Resize` stripped).
+
+use std::collections::{HashMap, HashSet};
+use std::path::Path;
+
+use freespace_labeller::models::manifest::{
+    Activation, ColorRange, Fit, InputSpec, Layout, LogitGrid, Role, SegmenterSpec, SizePolicy,
+};
+use freespace_labeller::models::Manifest;
+use freespace_train::deeplab::{self, DeeplabConfig};
+
+use crate::builder::{attribute, Attr};
+use crate::proto::NodeProto;
+use crate::rewrite::fold_space_to_batch_convs;
+use crate::{data_type, f32_tensor, i64_tensor, tensor_f32s, tensor_i64s, value_info, Dim, OnnxError, OnnxModel};
+
+/// Named f32 tensors `(name, shape, values)`, as `freespace_train` takes them.
+pub type Host = Vec<(String, Vec<usize>, Vec<f32>)>;
+
+/// The graph after the reading edits, with where each network convolution sits in it.
+#[derive(Debug, Clone)]
+pub struct DeeplabGraph {
+    /// The graph with float weights and dilated convolutions.
+    pub model: OnnxModel,
+    /// Network weights by [`deeplab`] name (`backbone.block7.dw.weight`, …).
+    pub tensors: Host,
+    /// For each [`ConvSpec::name`]: the index of its `Conv` node in `model`.
+    pub nodes: Vec<(String, usize)>,
+    /// `(Mul node, Add node)` output names folded into a convolution, by conv name.
+    pub folded_affine: Vec<(String, String, String)>,
+}
+
+fn invalid(msg: String) -> OnnxError {
+    OnnxError::Invalid(msg)
+}
+
+fn attr_ints(n: &NodeProto, name: &str) -> Option<Vec<i64>> {
+    n.attribute.iter().find(|a| a.name == name).map(|a| a.ints.clone())
+}
+
+fn attr_int(n: &NodeProto, name: &str) -> Option<i64> {
+    n.attribute.iter().find(|a| a.name == name).map(|a| a.i)
+}
+
+/// `(cout, cin/group, k, stride, dilation, groups)` of a `Conv` node with float weights, when
+/// its padding is the symmetric `dilation·(k−1)/2`.
+fn signature(m: &OnnxModel, n: &NodeProto) -> Option<(usize, usize, usize, usize, usize, usize)> {
+    let w = m.initializer(n.input.get(1)?)?;
+    if w.dims.len() != 4 || w.dims[2] != w.dims[3] {
+        return None;
+    }
+    let k = w.dims[2];
+    let one = |v: Option<Vec<i64>>| -> Option<i64> {
+        match v {
+            None => Some(1),
+            Some(v) if v.len() == 2 && v[0] == v[1] => Some(v[0]),
+            _ => None,
+        }
+    };
+    let s = one(attr_ints(n, "strides"))?;
+    let d = one(attr_ints(n, "dilations"))?;
+    let pad = d * (k - 1) / 2;
+    let pads = attr_ints(n, "pads").unwrap_or_else(|| vec![0; 4]);
+    if pads != vec![pad; 4] {
+        return None;
+    }
+    let g = attr_int(n, "group").unwrap_or(1);
+    Some((w.dims[0] as usize, w.dims[1] as usize, k as usize, s as usize, d as usize, g as usize))
+}
+
+/// The consumers of each value.
+fn consumers(m: &OnnxModel) -> HashMap<String, Vec<usize>> {
+    let mut c: HashMap<String, Vec<usize>> = HashMap::new();
+    for (i, n) in m.graph().node.iter().enumerate() {
+        for s in &n.input {
+            c.entry(s.clone()).or_default().push(i);
+        }
+    }
+    c
+}
+
+/// A per-channel `[1, C, 1, 1]` float initializer input of node `i` (the non-`from` input).
+fn channel_const(m: &OnnxModel, n: &NodeProto, from: &str, c: usize) -> Option<Vec<f32>> {
+    let other = n.input.iter().find(|s| s.as_str() != from)?;
+    let t = m.initializer(other)?;
+    let v = tensor_f32s(t)?;
+    (v.len() == c && n.input.len() == 2).then_some(v)
+}
+
+/// Loads `path` (the ADE20K DeepLab graph), applies the reading edits and returns its weights
+/// under the [`deeplab`] names.
+pub fn read_graph(path: &Path) -> Result<DeeplabGraph, OnnxError> {
+    let mut m = OnnxModel::load(path)?;
+    m.fold_dequantize_linear()?;
+    fold_space_to_batch_convs(&mut m)?;
+    let specs = deeplab::convs();
+    let g = m.graph();
+    let mut used = HashSet::new();
+    let mut nodes = Vec::new();
+    for c in &specs {
+        let want = (c.cout, c.cin, c.k, c.stride, c.dilation, c.groups);
+        let found = g.node.iter().enumerate().find(|(i, n)| {
+            n.op_type == "Conv" && !used.contains(i) && signature(&m, n) == Some(want)
+        });
+        let Some((i, _)) = found else {
+            return Err(invalid(format!(
+                "{}: no Conv with {} → {} channels, kernel {}, stride {}, dilation {}, groups {} \
+                 (is this deeplabv3_mnv2_ade20k.onnx?)",
+                path.display(),
+                c.cin * c.groups,
+                c.cout,
+                c.k,
+                c.stride,
+                c.dilation,
+                c.groups
+            )));
+        };
+        used.insert(i);
+        nodes.push((c.name.clone(), i));
+    }
+    let cons = consumers(&m);
+    let mut tensors = Vec::new();
+    let mut folded_affine = Vec::new();
+    for (c, (name, i)) in specs.iter().zip(&nodes) {
+        let n = &g.node[*i];
+        let w = m
+            .initializer(&n.input[1])
+            .and_then(tensor_f32s)
+            .ok_or_else(|| invalid(format!("{name}: weight {} is not a float initializer", n.input[1])))?;
+        let mut b = match n.input.get(2).filter(|s| !s.is_empty()) {
+            Some(bn) => m
+                .initializer(bn)
+                .and_then(tensor_f32s)
+                .ok_or_else(|| invalid(format!("{name}: bias {bn} is not a float initializer")))?,
+            None => vec![0.0; c.cout],
+        };
+        let mut w = w;
+        // A per-channel Mul then Add as the only consumers: fold them in.
+        let out = &n.output[0];
+        let only = |v: &str| match cons.get(v).map(Vec::as_slice) {
+            Some([j]) => Some(*j),
+            _ => None,
+        };
+        if let Some(mi) = only(out).filter(|&j| g.node[j].op_type == "Mul") {
+            let mn = &g.node[mi];
+            if let (Some(s), Some(ai)) = (
+                channel_const(&m, mn, out, c.cout),
+                only(&mn.output[0]).filter(|&j| g.node[j].op_type == "Add"),
+            ) {
+                let an = &g.node[ai];
+                if let Some(a) = channel_const(&m, an, &mn.output[0], c.cout) {
+                    let per = w.len() / c.cout;
+                    for (o, sv) in s.iter().enumerate() {
+                        for v in &mut w[o * per..(o + 1) * per] {
+                            *v *= sv;
+                        }
+                        b[o] = b[o] * sv + a[o];
+                    }
+                    folded_affine.push((name.clone(), mn.output[0].clone(), an.output[0].clone()));
+                }
+            }
+        }
+        tensors.push((format!("{name}.weight"), c.weight_shape(), w));
+        tensors.push((format!("{name}.bias"), vec![c.cout], b));
+    }
+    Ok(DeeplabGraph { model: m, tensors, nodes, folded_affine })
+}
+
+/// Why an export failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DeeplabExportError {
+    /// The base graph could not be read or edited.
+    #[error("deeplab export: {0}")]
+    Onnx(#[from] OnnxError),
+    /// A trained tensor is missing or misshapen.
+    #[error("deeplab export: {0}")]
+    Weights(String),
+    /// The size is not `8k + 1`.
+    #[error("deeplab export: {0}")]
+    Size(String),
+}
+
+/// The base graph `original` rewritten to run the trained weights `host` (every [`deeplab`]
+/// parameter) at `size`², output `logits` `[1, 2, q, q]` (0 = not free, 1 = free; `q = (size −
+/// 1) / 4 + 1` cells on the `align_corners` grid).
+pub fn export(
+    original: &Path,
+    cfg: &DeeplabConfig,
+    host: &[(String, Vec<usize>, Vec<f32>)],
+    size: usize,
+) -> Result<OnnxModel, DeeplabExportError> {
+    deeplab::check_size(size).map_err(|e| DeeplabExportError::Size(e.to_string()))?;
+    cfg.validate().map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
+    let dg = read_graph(original)?;
+    let mut m = dg.model;
+    let by: HashMap<&str, (&Vec<usize>, &Vec<f32>)> =
+        host.iter().map(|(n, s, d)| (n.as_str(), (s, d))).collect();
+    let specs = deeplab::convs();
+    // 1. Trained weights under new names.
+    for (c, (name, i)) in specs.iter().zip(&dg.nodes) {
+        for (suffix, shape) in [("weight", c.weight_shape()), ("bias", vec![c.cout])] {
+            let key = format!("{name}.{suffix}");
+            let (s, d) = by
+                .get(key.as_str())
+                .ok_or_else(|| DeeplabExportError::Weights(format!("missing {key}")))?;
+            if **s != shape {
+                return Err(DeeplabExportError::Weights(format!("{key} has shape {s:?}, expected {shape:?}")));
+            }
+            let dims: Vec<i64> = s.iter().map(|&v| v as i64).collect();
+            let tname = format!("trained/{key}");
+            let g = m.graph_mut();
+            g.initializer.push(f32_tensor(&tname, &dims, d));
+            let n = &mut g.node[*i];
+            let slot = if suffix == "weight" { 1 } else { 2 };
+            if n.input.len() <= slot {
+                n.input.resize(slot + 1, String::new());
+            }
+            n.input[slot] = tname;
+        }
+    }
+    // 2. The folded Mul/Add: their consumers read the convolution directly.
+    let conv_out: HashMap<&str, String> = dg
+        .nodes
+        .iter()
+        .map(|(n, i)| (n.as_str(), m.graph().node[*i].output[0].clone()))
+        .collect();
+    let mut drop_outs: HashSet<String> = HashSet::new();
+    let mut renames: HashMap<String, String> = HashMap::new();
+    for (name, mul, add) in &dg.folded_affine {
+        renames.insert(add.clone(), conv_out[name.as_str()].clone());
+        drop_outs.insert(mul.clone());
+        drop_outs.insert(add.clone());
+    }
+    {
+        let g = m.graph_mut();
+        g.node.retain(|n| !n.output.iter().any(|o| drop_outs.contains(o)));
+        for n in g.node.iter_mut() {
+            for s in n.input.iter_mut() {
+                if let Some(r) = renames.get(s) {
+                    *s = r.clone();
+                }
+            }
+        }
+    }
+    // 3. The head: grouped log-sum-exp of the classifier's logits at stride 4.
+    let cls_old = conv_out["classifier"].clone();
+    let cls = "head/ade_logits".to_string();
+    let s = size as i64;
+    let q = deeplab::logit_size(size) as i64;
+    let free: Vec<i64> = cfg.free_classes.iter().map(|&c| c as i64).collect();
+    let other: Vec<i64> = (0..deeplab::NUM_CLASSES as i64).filter(|c| !free.contains(c)).collect();
+    {
+        let g = m.graph_mut();
+        // The classifier's output under a fresh name (it is `logits` in an imported graph).
+        for n in g.node.iter_mut() {
+            for v in n.input.iter_mut().chain(n.output.iter_mut()) {
+                if *v == cls_old {
+                    *v = cls.clone();
+                }
+            }
+        }
+        g.output.clear();
+        g.initializer.push(i64_tensor("head/free_classes", &[free.len() as i64], &free));
+        g.initializer.push(i64_tensor("head/other_classes", &[other.len() as i64], &other));
+        let node = |op: &str, name: &str, ins: &[&str], out: &str, attrs: Vec<(&str, Attr)>| NodeProto {
+            op_type: op.into(),
+            name: name.into(),
+            input: ins.iter().map(|v| v.to_string()).collect(),
+            output: vec![out.into()],
+            attribute: attrs.into_iter().map(|(k, v)| attribute(k, v)).collect(),
+            ..Default::default()
+        };
+        let lse = || vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))];
+        g.node.push(node("Gather", "head/gather_free", &[&cls, "head/free_classes"], "head/free_logits", vec![("axis", Attr::Int(1))]));
+        g.node.push(node("Gather", "head/gather_other", &[&cls, "head/other_classes"], "head/other_logits", vec![("axis", Attr::Int(1))]));
+        g.node.push(node("ReduceLogSumExp", "head/lse_free", &["head/free_logits"], "head/free", lse()));
+        g.node.push(node("ReduceLogSumExp", "head/lse_other", &["head/other_logits"], "head/not_free", lse()));
+        g.node.push(node("Concat", "head/concat", &["head/not_free", "head/free"], "logits", vec![("axis", Attr::Int(1))]));
+        g.output.push(value_info("logits", data_type::FLOAT, &[Dim::Fixed(1), Dim::Fixed(2), Dim::Fixed(q), Dim::Fixed(q)]));
+    }
+    m.prune();
+    // 4. Size-dependent constants.
+    let f = ((size - 1) / 8 + 1) as i64;
+    m.set_input_dims("image", &[Dim::Fixed(1), Dim::Fixed(3), Dim::Fixed(s), Dim::Fixed(s)])?;
+    m.clear_value_info();
+    let mut new_inits = Vec::new();
+    let g = m.graph();
+    let mut edits: Vec<(usize, Option<Vec<i64>>, Option<(usize, String)>)> = Vec::new();
+    for (i, n) in g.node.iter().enumerate() {
+        match n.op_type.as_str() {
+            "AveragePool" => {
+                let k = attr_ints(n, "kernel_shape").unwrap_or_default();
+                if k.len() == 2 && k[0] == k[1] && k[0] > 1 {
+                    edits.push((i, Some(vec![f, f]), None));
+                }
+            }
+            "Resize" => {
+                let sizes = n.input.get(3).filter(|v| !v.is_empty()).and_then(|v| m.initializer(v)).and_then(tensor_i64s);
+                let scales = n.input.get(2).filter(|v| !v.is_empty()).and_then(|v| m.initializer(v)).and_then(tensor_f32s);
+                if let Some(sz) = sizes.filter(|v| v.len() == 4) {
+                    // The decoder's 65 → 129 upsampling.
+                    let name = format!("size{size}/{}", n.name);
+                    new_inits.push(i64_tensor(&name, &[4], &[sz[0], sz[1], q, q]));
+                    edits.push((i, None, Some((3, name))));
+                } else if let Some(sc) = scales.filter(|v| v.len() == 4 && (v[2] != 1.0 || v[3] != 1.0)) {
+                    // Image pooling's 1 → feature-size broadcast.
+                    let name = format!("size{size}/{}", n.name);
+                    let _ = sc;
+                    new_inits.push(f32_tensor(&name, &[4], &[1.0, 1.0, f as f32, f as f32]));
+                    edits.push((i, None, Some((2, name))));
+                }
+            }
+            _ => {}
+        }
+    }
+    let g = m.graph_mut();
+    g.initializer.extend(new_inits);
+    for (i, ks, inp) in edits {
+        let n = &mut g.node[i];
+        if let Some(ks) = ks {
+            n.attribute.retain(|a| a.name != "kernel_shape");
+            n.attribute.push(attribute("kernel_shape", Attr::Ints(ks)));
+        }
+        if let Some((slot, name)) = inp {
+            n.input[slot] = name;
+        }
+    }
+    m.prune();
+    Ok(m)
+}
+
+/// The manifest of an exported fine-tuned DeepLab: letterbox at `size`², symmetric range, grey
+/// padding (as the ADE20K prior), `logits` `[1,2,q,q]` at stride 4 on the `align_corners` grid,
+/// free class 1.
+pub fn manifest(file: &str, size: usize) -> Manifest {
+    Manifest {
+        role: Role::Segmenter,
+        file: file.into(),
+        name: Some("freespace_deeplabv3_ade".into()),
+        description: format!(
+            "DeepLabV3-MobileNetV2 ADE20K fine-tuned on free-space masks (freespace train --arch deeplabv3-ade), {size}x{size} letterbox"
+        ),
+        source: "fine-tuned from TF Hub lite-model/deeplabv3-mobilenetv2-ade20k/1 (Apache-2.0)".into(),
+        input: InputSpec {
+            name: "image".into(),
+            layout: Layout::Nchw,
+            range: ColorRange::Symmetric,
+            mean: None,
+            std: None,
+            size: SizePolicy::Fixed { width: size as u32, height: size as u32 },
+            fit: Fit::Letterbox,
+            pad: Some([127.5, 127.5, 127.5]),
+        },
+        depth: None,
+        features: None,
+        segmenter: Some(SegmenterSpec {
+            grid: LogitGrid::AlignCorners,
+            activation: Activation::Softmax,
+            ..SegmenterSpec::new("logits", 1, 4)
+        }),
+        semantic_prior: None,
+    }
+}
+

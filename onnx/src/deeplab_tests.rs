@@ -1,0 +1,218 @@
+//! Tests of the DeepLab reading and export against ONNX Runtime (the shared model when present).
+
+use std::path::{Path, PathBuf};
+
+use freespace_labeller::models::manifest::presets;
+use freespace_labeller::models::{preprocess, SegmenterModel, SemanticPriorModel};
+use freespace_labeller::runtime::{available_or_skip, session_from_bytes, SessionConfig};
+use freespace_train::candle_core::{Device, Tensor};
+use freespace_train::deeplab::{self, DeeplabConfig};
+
+use super::deeplab::{export, manifest, read_graph};
+use crate::{data_type, Dim, OnnxModel};
+
+fn shared_deeplab(test: &str) -> Option<PathBuf> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/models/deeplabv3_mnv2_ade20k.onnx");
+    if !p.is_file() {
+        eprintln!("SKIP {test}: ../shared/models/deeplabv3_mnv2_ade20k.onnx is absent");
+        return None;
+    }
+    available_or_skip(test).then_some(p)
+}
+
+fn cfg() -> DeeplabConfig {
+    DeeplabConfig::new(presets::ADE20K_WALKABLE.to_vec())
+}
+
+/// A procedural scene stretched to `size`², as `[1,3,S,S]` in [-1, 1].
+fn scene_input(seed: u64, size: usize) -> Vec<f32> {
+    let img = crate::quantize::procedural_scenes(seed as usize + 1).pop().expect("scene");
+    let img = preprocess::resize_rgb(&img, size, size);
+    let n = size * size;
+    let mut x = vec![0f32; 3 * n];
+    for (i, px) in img.as_raw().chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            x[c * n + i] = px[c] as f32 / 127.5 - 1.0;
+        }
+    }
+    x
+}
+
+fn max_abs(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+}
+
+fn run_ort(m: &OnnxModel, x: &[f32], size: usize, outs: &[&str]) -> Vec<(Vec<i64>, Vec<f32>)> {
+    let mut s = session_from_bytes(&m.to_bytes(), &SessionConfig::with_threads(2)).expect("session");
+    let t = ort::value::Tensor::from_array(([1usize, 3, size, size], x.to_vec().into_boxed_slice())).expect("tensor");
+    let res = s.run(ort::inputs!["image" => t]).expect("run");
+    outs.iter()
+        .map(|o| {
+            let (shape, d) = res[*o].try_extract_tensor::<f32>().expect("output");
+            (shape.to_vec(), d.to_vec())
+        })
+        .collect()
+}
+
+/// (a) The candle network on the weights read from the graph against ONNX Runtime on the
+/// original file (its int8 `DequantizeLinear` weights and space-to-batch chains as they are):
+/// features, 151 logits at 129² and the final 513² logits, max abs difference ≤ 1e-3; and the
+/// grouped free-space probability equals the summed walkable-class softmax.
+#[test]
+fn shared_deeplab_candle_forward_matches_ort_on_the_original_graph() {
+    let name = "shared_deeplab_candle_forward_matches_ort_on_the_original_graph";
+    let Some(src) = shared_deeplab(name) else { return };
+    let dg = read_graph(&src).expect("read");
+    assert_eq!(dg.folded_affine.len(), 10, "the ten dilated depth-wise convs' Mul/Add");
+    let c = cfg();
+    let p = c.load(&dg.tensors).expect("load");
+    let size = 513;
+    let x = scene_input(3, size);
+    let xt = Tensor::from_vec(x.clone(), (1, 3, size, size), &Device::Cpu).unwrap();
+    let o = deeplab::forward_parts(&c, &p, &xt).expect("forward");
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let mut orig = OnnxModel::load(&src).expect("load original");
+    let cls_out = dg.model.graph().node[dg.nodes.iter().find(|(n, _)| n == "classifier").unwrap().1].output[0].clone();
+    orig.add_output(&cls_out, data_type::FLOAT, &[Dim::Fixed(1), Dim::Fixed(151), Dim::Fixed(129), Dim::Fixed(129)]).unwrap();
+    let r = run_ort(&orig, &x, size, &["features", &cls_out, "logits"]);
+    let df = max_abs(&flat(&o.features), &r[0].1);
+    let dz = max_abs(&flat(&o.ade_logits), &r[1].1);
+    let full = deeplab::resize_align_corners(&o.ade_logits, size, size).unwrap();
+    let dl = max_abs(&flat(&full), &r[2].1);
+    let zmax = r[1].1.iter().fold(0f32, |a, v| a.max(v.abs()));
+    eprintln!("candle vs ORT (original graph, 513²): features {df:.2e}, 129² logits {dz:.2e}, 513² logits {dl:.2e} (|logit| up to {zmax:.1})");
+    assert!(df <= 1e-3 && dz <= 1e-3 && dl <= 1e-3, "{df} {dz} {dl}");
+    // The grouped head's probability is the prior's: Σ softmax over the walkable classes.
+    let g = deeplab::group_logits(&c, &o.ade_logits).unwrap();
+    let pf = flat(&deeplab::free_probability(&g).unwrap());
+    let n = 129 * 129;
+    let z = &r[1].1;
+    let mut worst = 0f32;
+    for i in 0..n {
+        let m = (0..151).map(|k| z[k * n + i]).fold(f32::NEG_INFINITY, f32::max);
+        let e: Vec<f32> = (0..151).map(|k| (z[k * n + i] - m).exp()).collect();
+        let tot: f32 = e.iter().sum();
+        let pw: f32 = c.free_classes.iter().map(|&k| e[k]).sum::<f32>() / tot;
+        worst = worst.max((pw - pf[i]).abs());
+    }
+    eprintln!("grouped P(free) vs ORT's summed walkable softmax: max |dP| {worst:.2e}");
+    assert!(worst <= 1e-4, "{worst}");
+}
+
+fn iou(pred: &[bool], gt: &[bool]) -> f64 {
+    let i = pred.iter().zip(gt).filter(|(a, b)| **a && **b).count();
+    let u = pred.iter().zip(gt).filter(|(a, b)| **a || **b).count();
+    if u == 0 { 1.0 } else { i as f64 / u as f64 }
+}
+
+/// (b) Before fine-tuning, the exported segmenter (ADE-initialised 2-class head) gives the
+/// labeller's walkable-ground prior: same free-space probability through `SegmenterModel` as
+/// `SemanticPriorModel` gives on the imported graph, and the same IoU against the scene's
+/// ground truth, on procedural scenes of two aspect ratios.
+#[test]
+fn shared_deeplab_at_init_equals_the_walkable_ground_prior() {
+    let name = "shared_deeplab_at_init_equals_the_walkable_ground_prior";
+    let Some(src) = shared_deeplab(name) else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    // The prior as `models import` installs it.
+    let prior_dir = tmp.path().join("prior");
+    std::fs::create_dir_all(&prior_dir).unwrap();
+    let mut imported = OnnxModel::load(&src).unwrap();
+    crate::import::apply_edits("deeplabv3_ade20k", &mut imported).unwrap();
+    imported.save(&prior_dir.join("model.onnx")).unwrap();
+    presets::deeplab_prior().save(&prior_dir).unwrap();
+    // The fine-tuning start point, exported.
+    let c = cfg();
+    let dg = read_graph(&src).unwrap();
+    let seg_dir = tmp.path().join("seg");
+    export(&src, &c, &dg.tensors, 513).unwrap().save(&seg_dir.join("model.onnx")).unwrap();
+    manifest("model.onnx", 513).save(&seg_dir).unwrap();
+    let sc = SessionConfig::with_threads(2);
+    let mut prior = SemanticPriorModel::open(&prior_dir, &sc).unwrap();
+    let mut seg = SegmenterModel::open(&seg_dir, &sc).unwrap();
+    for (seed, w, h) in [(0u64, 640usize, 480usize), (1, 480, 640)] {
+        let params = freespace_core::scene::SceneParams {
+            seed,
+            width: w,
+            height: h,
+            ..Default::default()
+        };
+        let scene = freespace_core::scene::render(&params);
+        let a = prior.predict(&scene.rgb).unwrap();
+        let b = seg.predict(&scene.rgb).unwrap();
+        let gt: Vec<bool> = scene.free.as_slice().to_vec();
+        let pa: Vec<bool> = a.probability.iter().map(|&v| v > 0.5).collect();
+        let pb: Vec<bool> = b.probability.iter().map(|&v| v > 0.5).collect();
+        let dmax = max_abs(&a.probability, &b.probability);
+        let dmean = a.probability.iter().zip(&b.probability).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.probability.len() as f64;
+        let (ia, ib, agree) = (iou(&pa, &gt), iou(&pb, &gt), iou(&pa, &pb));
+        eprintln!("scene {seed} {w}x{h}: prior IoU {ia:.4}, fine-tune start IoU {ib:.4}, masks agree (IoU) {agree:.4}, |dP| mean {dmean:.2e} max {dmax:.3}");
+        assert!((ia - ib).abs() <= 1e-3, "{ia} vs {ib}");
+        assert!(agree >= 0.999 && dmax <= 1e-3, "{agree} {dmax}");
+    }
+}
+
+/// (5) The export runs the trained architecture: perturbed (as if trained) weights, exported at
+/// 321², give ONNX Runtime free-space logits (81² cells) within 1e-3 of the candle forward.
+#[test]
+fn shared_deeplab_export_matches_candle_forward() {
+    let name = "shared_deeplab_export_matches_candle_forward";
+    let Some(src) = shared_deeplab(name) else { return };
+    let c = cfg();
+    let dg = read_graph(&src).unwrap();
+    let mut host = dg.tensors.clone();
+    let mut rng = freespace_train::rng::Rng::new(4);
+    for (n, _, d) in host.iter_mut() {
+        if c.trains(n.trim_end_matches(".weight").trim_end_matches(".bias")) {
+            let scale = d.iter().map(|v| v.abs()).fold(0f32, f32::max) * 0.05;
+            for v in d.iter_mut() {
+                *v += rng.normal() * scale;
+            }
+        }
+    }
+    let p = c.load(&host).unwrap();
+    let size = 321;
+    let m = export(&src, &c, &host, size).unwrap();
+    let x = scene_input(5, size);
+    let xt = Tensor::from_vec(x.clone(), (1, 3, size, size), &Device::Cpu).unwrap();
+    let o = deeplab::forward_parts(&c, &p, &xt).unwrap();
+    let want = deeplab::group_logits(&c, &o.ade_logits).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let r = run_ort(&m, &x, size, &["logits"]);
+    let q = deeplab::logit_size(size) as i64;
+    assert_eq!(r[0].0, vec![1, 2, q, q]);
+    let d = max_abs(&r[0].1, &want);
+    eprintln!("export at {size}² vs candle: max abs logit difference {d:.2e}");
+    assert!(d <= 1e-3, "{d}");
+    // The `models import`ed file (float weights, dilated convs, `logits` = the classifier's
+    // 129² output) reads to the same tensors and exports the same model.
+    let tmp = tempfile::tempdir().unwrap();
+    let mut imported = OnnxModel::load(&src).unwrap();
+    crate::import::apply_edits("deeplabv3_ade20k", &mut imported).unwrap();
+    let ip = tmp.path().join("imported.onnx");
+    imported.save(&ip).unwrap();
+    let di = read_graph(&ip).unwrap();
+    assert_eq!(di.tensors.len(), dg.tensors.len());
+    for ((n, _, a), (_, _, b)) in dg.tensors.iter().zip(&di.tensors) {
+        assert!(max_abs(a, b) <= 1e-6, "{n}");
+    }
+    let r2 = run_ort(&export(&ip, &c, &host, size).unwrap(), &x, size, &["logits"]);
+    let d2 = max_abs(&r2[0].1, &want);
+    assert!(d2 <= 1e-3, "export from the imported graph: {d2}");
+    let man = manifest("model.onnx", size);
+    let back = freespace_labeller::models::Manifest::parse(&man.to_toml(), Path::new("manifest.toml")).unwrap();
+    assert_eq!(back.role, freespace_labeller::models::Role::Segmenter);
+}
+
+/// Without the shared model: another graph is refused with a message naming the missing
+/// convolution, and a size that is not `8k + 1` is refused before any reading.
+#[test]
+fn deeplab_reading_refuses_other_graphs_and_sizes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let p = tmp.path().join("cnn.onnx");
+    crate::fixtures::cnn("image", &["feat_a"], 8, 4).save(&p).unwrap();
+    let e = read_graph(&p).unwrap_err().to_string();
+    assert!(e.contains("no Conv with 3 → 32 channels") && e.contains("cnn.onnx"), "{e}");
+    let e = export(&p, &cfg(), &[], 320).unwrap_err().to_string();
+    assert!(e.contains("8k + 1"), "{e}");
+}
