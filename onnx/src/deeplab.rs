@@ -33,7 +33,10 @@ use freespace_train::deeplab::{self, DeeplabConfig};
 use crate::builder::{attribute, Attr};
 use crate::proto::NodeProto;
 use crate::rewrite::fold_space_to_batch_convs;
-use crate::{data_type, f32_tensor, i64_tensor, tensor_f32s, tensor_i64s, value_info, Dim, OnnxError, OnnxModel};
+use crate::{
+    data_type, f32_tensor, i64_tensor, tensor_f32s, tensor_i64s, value_info, Dim, OnnxError,
+    OnnxModel,
+};
 
 /// Named f32 tensors `(name, shape, values)`, as `freespace_train` takes them.
 pub type Host = Vec<(String, Vec<usize>, Vec<f32>)>;
@@ -56,7 +59,10 @@ fn invalid(msg: String) -> OnnxError {
 }
 
 fn attr_ints(n: &NodeProto, name: &str) -> Option<Vec<i64>> {
-    n.attribute.iter().find(|a| a.name == name).map(|a| a.ints.clone())
+    n.attribute
+        .iter()
+        .find(|a| a.name == name)
+        .map(|a| a.ints.clone())
 }
 
 fn attr_int(n: &NodeProto, name: &str) -> Option<i64> {
@@ -86,7 +92,14 @@ fn signature(m: &OnnxModel, n: &NodeProto) -> Option<(usize, usize, usize, usize
         return None;
     }
     let g = attr_int(n, "group").unwrap_or(1);
-    Some((w.dims[0] as usize, w.dims[1] as usize, k as usize, s as usize, d as usize, g as usize))
+    Some((
+        w.dims[0] as usize,
+        w.dims[1] as usize,
+        k as usize,
+        s as usize,
+        d as usize,
+        g as usize,
+    ))
 }
 
 /// The consumers of each value.
@@ -147,7 +160,12 @@ pub fn read_graph(path: &Path) -> Result<DeeplabGraph, OnnxError> {
         let w = m
             .initializer(&n.input[1])
             .and_then(tensor_f32s)
-            .ok_or_else(|| invalid(format!("{name}: weight {} is not a float initializer", n.input[1])))?;
+            .ok_or_else(|| {
+                invalid(format!(
+                    "{name}: weight {} is not a float initializer",
+                    n.input[1]
+                ))
+            })?;
         let mut b = match n.input.get(2).filter(|s| !s.is_empty()) {
             Some(bn) => m
                 .initializer(bn)
@@ -184,8 +202,17 @@ pub fn read_graph(path: &Path) -> Result<DeeplabGraph, OnnxError> {
         tensors.push((format!("{name}.weight"), c.weight_shape(), w));
         tensors.push((format!("{name}.bias"), vec![c.cout], b));
     }
-    Ok(DeeplabGraph { model: m, tensors, nodes, folded_affine })
+    Ok(DeeplabGraph {
+        model: m,
+        tensors,
+        nodes,
+        folded_affine,
+    })
 }
+
+/// A size edit of node `.0`: a new `kernel_shape`, and/or input slot `.2.0` set to the
+/// initializer named `.2.1`.
+type SizeEdit = (usize, Option<Vec<i64>>, Option<(usize, String)>);
 
 /// Why an export failed.
 #[derive(Debug, thiserror::Error)]
@@ -211,7 +238,8 @@ pub fn export(
     size: usize,
 ) -> Result<OnnxModel, DeeplabExportError> {
     deeplab::check_size(size).map_err(|e| DeeplabExportError::Size(e.to_string()))?;
-    cfg.validate().map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
+    cfg.validate()
+        .map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
     let dg = read_graph(original)?;
     let mut m = dg.model;
     let by: HashMap<&str, (&Vec<usize>, &Vec<f32>)> =
@@ -225,7 +253,9 @@ pub fn export(
                 .get(key.as_str())
                 .ok_or_else(|| DeeplabExportError::Weights(format!("missing {key}")))?;
             if **s != shape {
-                return Err(DeeplabExportError::Weights(format!("{key} has shape {s:?}, expected {shape:?}")));
+                return Err(DeeplabExportError::Weights(format!(
+                    "{key} has shape {s:?}, expected {shape:?}"
+                )));
             }
             let dims: Vec<i64> = s.iter().map(|&v| v as i64).collect();
             let tname = format!("trained/{key}");
@@ -254,7 +284,8 @@ pub fn export(
     }
     {
         let g = m.graph_mut();
-        g.node.retain(|n| !n.output.iter().any(|o| drop_outs.contains(o)));
+        g.node
+            .retain(|n| !n.output.iter().any(|o| drop_outs.contains(o)));
         for n in g.node.iter_mut() {
             for s in n.input.iter_mut() {
                 if let Some(r) = renames.get(s) {
@@ -269,7 +300,9 @@ pub fn export(
     let s = size as i64;
     let q = deeplab::logit_size(size) as i64;
     let free: Vec<i64> = cfg.free_classes.iter().map(|&c| c as i64).collect();
-    let other: Vec<i64> = (0..deeplab::NUM_CLASSES as i64).filter(|c| !free.contains(c)).collect();
+    let other: Vec<i64> = (0..deeplab::NUM_CLASSES as i64)
+        .filter(|c| !free.contains(c))
+        .collect();
     {
         let g = m.graph_mut();
         // The classifier's output under a fresh name (it is `logits` in an imported graph).
@@ -281,32 +314,75 @@ pub fn export(
             }
         }
         g.output.clear();
-        g.initializer.push(i64_tensor("head/free_classes", &[free.len() as i64], &free));
-        g.initializer.push(i64_tensor("head/other_classes", &[other.len() as i64], &other));
-        let node = |op: &str, name: &str, ins: &[&str], out: &str, attrs: Vec<(&str, Attr)>| NodeProto {
-            op_type: op.into(),
-            name: name.into(),
-            input: ins.iter().map(|v| v.to_string()).collect(),
-            output: vec![out.into()],
-            attribute: attrs.into_iter().map(|(k, v)| attribute(k, v)).collect(),
-            ..Default::default()
-        };
+        g.initializer
+            .push(i64_tensor("head/free_classes", &[free.len() as i64], &free));
+        g.initializer.push(i64_tensor(
+            "head/other_classes",
+            &[other.len() as i64],
+            &other,
+        ));
+        let node =
+            |op: &str, name: &str, ins: &[&str], out: &str, attrs: Vec<(&str, Attr)>| NodeProto {
+                op_type: op.into(),
+                name: name.into(),
+                input: ins.iter().map(|v| v.to_string()).collect(),
+                output: vec![out.into()],
+                attribute: attrs.into_iter().map(|(k, v)| attribute(k, v)).collect(),
+                ..Default::default()
+            };
         let lse = || vec![("axes", Attr::Ints(vec![1])), ("keepdims", Attr::Int(1))];
-        g.node.push(node("Gather", "head/gather_free", &[&cls, "head/free_classes"], "head/free_logits", vec![("axis", Attr::Int(1))]));
-        g.node.push(node("Gather", "head/gather_other", &[&cls, "head/other_classes"], "head/other_logits", vec![("axis", Attr::Int(1))]));
-        g.node.push(node("ReduceLogSumExp", "head/lse_free", &["head/free_logits"], "head/free", lse()));
-        g.node.push(node("ReduceLogSumExp", "head/lse_other", &["head/other_logits"], "head/not_free", lse()));
-        g.node.push(node("Concat", "head/concat", &["head/not_free", "head/free"], "logits", vec![("axis", Attr::Int(1))]));
-        g.output.push(value_info("logits", data_type::FLOAT, &[Dim::Fixed(1), Dim::Fixed(2), Dim::Fixed(q), Dim::Fixed(q)]));
+        g.node.push(node(
+            "Gather",
+            "head/gather_free",
+            &[&cls, "head/free_classes"],
+            "head/free_logits",
+            vec![("axis", Attr::Int(1))],
+        ));
+        g.node.push(node(
+            "Gather",
+            "head/gather_other",
+            &[&cls, "head/other_classes"],
+            "head/other_logits",
+            vec![("axis", Attr::Int(1))],
+        ));
+        g.node.push(node(
+            "ReduceLogSumExp",
+            "head/lse_free",
+            &["head/free_logits"],
+            "head/free",
+            lse(),
+        ));
+        g.node.push(node(
+            "ReduceLogSumExp",
+            "head/lse_other",
+            &["head/other_logits"],
+            "head/not_free",
+            lse(),
+        ));
+        g.node.push(node(
+            "Concat",
+            "head/concat",
+            &["head/not_free", "head/free"],
+            "logits",
+            vec![("axis", Attr::Int(1))],
+        ));
+        g.output.push(value_info(
+            "logits",
+            data_type::FLOAT,
+            &[Dim::Fixed(1), Dim::Fixed(2), Dim::Fixed(q), Dim::Fixed(q)],
+        ));
     }
     m.prune();
     // 4. Size-dependent constants.
     let f = ((size - 1) / 8 + 1) as i64;
-    m.set_input_dims("image", &[Dim::Fixed(1), Dim::Fixed(3), Dim::Fixed(s), Dim::Fixed(s)])?;
+    m.set_input_dims(
+        "image",
+        &[Dim::Fixed(1), Dim::Fixed(3), Dim::Fixed(s), Dim::Fixed(s)],
+    )?;
     m.clear_value_info();
     let mut new_inits = Vec::new();
     let g = m.graph();
-    let mut edits: Vec<(usize, Option<Vec<i64>>, Option<(usize, String)>)> = Vec::new();
+    let mut edits: Vec<SizeEdit> = Vec::new();
     for (i, n) in g.node.iter().enumerate() {
         match n.op_type.as_str() {
             "AveragePool" => {
@@ -316,17 +392,27 @@ pub fn export(
                 }
             }
             "Resize" => {
-                let sizes = n.input.get(3).filter(|v| !v.is_empty()).and_then(|v| m.initializer(v)).and_then(tensor_i64s);
-                let scales = n.input.get(2).filter(|v| !v.is_empty()).and_then(|v| m.initializer(v)).and_then(tensor_f32s);
+                let sizes = n
+                    .input
+                    .get(3)
+                    .filter(|v| !v.is_empty())
+                    .and_then(|v| m.initializer(v))
+                    .and_then(tensor_i64s);
+                let scales = n
+                    .input
+                    .get(2)
+                    .filter(|v| !v.is_empty())
+                    .and_then(|v| m.initializer(v))
+                    .and_then(tensor_f32s);
                 if let Some(sz) = sizes.filter(|v| v.len() == 4) {
                     // The decoder's 65 → 129 upsampling.
                     let name = format!("size{size}/{}", n.name);
                     new_inits.push(i64_tensor(&name, &[4], &[sz[0], sz[1], q, q]));
                     edits.push((i, None, Some((3, name))));
-                } else if let Some(sc) = scales.filter(|v| v.len() == 4 && (v[2] != 1.0 || v[3] != 1.0)) {
-                    // Image pooling's 1 → feature-size broadcast.
+                } else if scales.is_some_and(|v| v.len() == 4 && (v[2] != 1.0 || v[3] != 1.0)) {
+                    // Image pooling's 1 → feature-size broadcast (the identity resize of the
+                    // low-level branch has scales of one and stays).
                     let name = format!("size{size}/{}", n.name);
-                    let _ = sc;
                     new_inits.push(f32_tensor(&name, &[4], &[1.0, 1.0, f as f32, f as f32]));
                     edits.push((i, None, Some((2, name))));
                 }
@@ -383,3 +469,63 @@ pub fn manifest(file: &str, size: usize) -> Manifest {
     }
 }
 
+/// The fine-tuning start point `freespace train --arch deeplabv3-ade` reads from a model folder
+/// (the `deeplabv3_ade20k` semantic prior that `models import` writes, or any folder whose
+/// manifest points at the ADE20K DeepLab graph).
+#[derive(Debug, Clone)]
+pub struct DeeplabBase {
+    /// The ONNX file (the export rewrites it again).
+    pub onnx: std::path::PathBuf,
+    /// The walkable-ground classes: the manifest's `semantic_prior.floor_classes`, else
+    /// `presets::ADE20K_WALKABLE`.
+    pub free_classes: Vec<usize>,
+    /// The network weights under the [`deeplab`] names.
+    pub tensors: Host,
+}
+
+/// Opens a base model folder and reads its weights: every check (manifest, file, graph layout)
+/// before any photo is read, each failure one line naming the folder or file.
+pub fn open_base(dir: &Path) -> Result<DeeplabBase, String> {
+    let manifest = Manifest::load(dir).map_err(|e| {
+        format!(
+            "deeplab base model {}: {e} (run `freespace models import --from ../shared/models`, or name the folder with --base)",
+            dir.display()
+        )
+    })?;
+    let onnx = manifest.model_file(dir);
+    let free_classes = manifest
+        .semantic_prior
+        .as_ref()
+        .map(|s| s.floor_classes.clone())
+        .unwrap_or_else(|| freespace_labeller::models::manifest::presets::ADE20K_WALKABLE.to_vec());
+    let g = read_graph(&onnx).map_err(|e| format!("deeplab base model {}: {e}", onnx.display()))?;
+    Ok(DeeplabBase {
+        onnx,
+        free_classes,
+        tensors: g.tensors,
+    })
+}
+
+/// Exports trained weights as a segmenter folder: `out` (the `.onnx` file) and its
+/// `manifest.toml` beside it; returns the manifest's path.
+pub fn export_folder(
+    base: &DeeplabBase,
+    cfg: &DeeplabConfig,
+    host: &[(String, Vec<usize>, Vec<f32>)],
+    size: usize,
+    out: &Path,
+) -> Result<std::path::PathBuf, DeeplabExportError> {
+    let m = export(&base.onnx, cfg, host, size)?;
+    m.save(out)?;
+    let dir = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let file = out
+        .file_name()
+        .and_then(|f| f.to_str())
+        .unwrap_or("model.onnx");
+    manifest(file, size).save(dir).map_err(|e| {
+        DeeplabExportError::Weights(format!("writing the manifest in {}: {e}", dir.display()))
+    })
+}

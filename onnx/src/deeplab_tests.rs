@@ -12,7 +12,8 @@ use super::deeplab::{export, manifest, read_graph};
 use crate::{data_type, Dim, OnnxModel};
 
 fn shared_deeplab(test: &str) -> Option<PathBuf> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/models/deeplabv3_mnv2_ade20k.onnx");
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/models/deeplabv3_mnv2_ade20k.onnx");
     if !p.is_file() {
         eprintln!("SKIP {test}: ../shared/models/deeplabv3_mnv2_ade20k.onnx is absent");
         return None;
@@ -26,7 +27,9 @@ fn cfg() -> DeeplabConfig {
 
 /// A procedural scene stretched to `size`², as `[1,3,S,S]` in [-1, 1].
 fn scene_input(seed: u64, size: usize) -> Vec<f32> {
-    let img = crate::quantize::procedural_scenes(seed as usize + 1).pop().expect("scene");
+    let img = crate::quantize::procedural_scenes(seed as usize + 1)
+        .pop()
+        .expect("scene");
     let img = preprocess::resize_rgb(&img, size, size);
     let n = size * size;
     let mut x = vec![0f32; 3 * n];
@@ -40,12 +43,18 @@ fn scene_input(seed: u64, size: usize) -> Vec<f32> {
 
 fn max_abs(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
 }
 
 fn run_ort(m: &OnnxModel, x: &[f32], size: usize, outs: &[&str]) -> Vec<(Vec<i64>, Vec<f32>)> {
-    let mut s = session_from_bytes(&m.to_bytes(), &SessionConfig::with_threads(2)).expect("session");
-    let t = ort::value::Tensor::from_array(([1usize, 3, size, size], x.to_vec().into_boxed_slice())).expect("tensor");
+    let mut s =
+        session_from_bytes(&m.to_bytes(), &SessionConfig::with_threads(2)).expect("session");
+    let t =
+        ort::value::Tensor::from_array(([1usize, 3, size, size], x.to_vec().into_boxed_slice()))
+            .expect("tensor");
     let res = s.run(ort::inputs!["image" => t]).expect("run");
     outs.iter()
         .map(|o| {
@@ -62,9 +71,15 @@ fn run_ort(m: &OnnxModel, x: &[f32], size: usize, outs: &[&str]) -> Vec<(Vec<i64
 #[test]
 fn shared_deeplab_candle_forward_matches_ort_on_the_original_graph() {
     let name = "shared_deeplab_candle_forward_matches_ort_on_the_original_graph";
-    let Some(src) = shared_deeplab(name) else { return };
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
     let dg = read_graph(&src).expect("read");
-    assert_eq!(dg.folded_affine.len(), 10, "the ten dilated depth-wise convs' Mul/Add");
+    assert_eq!(
+        dg.folded_affine.len(),
+        10,
+        "the ten dilated depth-wise convs' Mul/Add"
+    );
     let c = cfg();
     let p = c.load(&dg.tensors).expect("load");
     let size = 513;
@@ -73,8 +88,21 @@ fn shared_deeplab_candle_forward_matches_ort_on_the_original_graph() {
     let o = deeplab::forward_parts(&c, &p, &xt).expect("forward");
     let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let mut orig = OnnxModel::load(&src).expect("load original");
-    let cls_out = dg.model.graph().node[dg.nodes.iter().find(|(n, _)| n == "classifier").unwrap().1].output[0].clone();
-    orig.add_output(&cls_out, data_type::FLOAT, &[Dim::Fixed(1), Dim::Fixed(151), Dim::Fixed(129), Dim::Fixed(129)]).unwrap();
+    let cls_out = dg.model.graph().node
+        [dg.nodes.iter().find(|(n, _)| n == "classifier").unwrap().1]
+        .output[0]
+        .clone();
+    orig.add_output(
+        &cls_out,
+        data_type::FLOAT,
+        &[
+            Dim::Fixed(1),
+            Dim::Fixed(151),
+            Dim::Fixed(129),
+            Dim::Fixed(129),
+        ],
+    )
+    .unwrap();
     let r = run_ort(&orig, &x, size, &["features", &cls_out, "logits"]);
     let df = max_abs(&flat(&o.features), &r[0].1);
     let dz = max_abs(&flat(&o.ade_logits), &r[1].1);
@@ -90,7 +118,9 @@ fn shared_deeplab_candle_forward_matches_ort_on_the_original_graph() {
     let z = &r[1].1;
     let mut worst = 0f32;
     for i in 0..n {
-        let m = (0..151).map(|k| z[k * n + i]).fold(f32::NEG_INFINITY, f32::max);
+        let m = (0..151)
+            .map(|k| z[k * n + i])
+            .fold(f32::NEG_INFINITY, f32::max);
         let e: Vec<f32> = (0..151).map(|k| (z[k * n + i] - m).exp()).collect();
         let tot: f32 = e.iter().sum();
         let pw: f32 = c.free_classes.iter().map(|&k| e[k]).sum::<f32>() / tot;
@@ -103,7 +133,11 @@ fn shared_deeplab_candle_forward_matches_ort_on_the_original_graph() {
 fn iou(pred: &[bool], gt: &[bool]) -> f64 {
     let i = pred.iter().zip(gt).filter(|(a, b)| **a && **b).count();
     let u = pred.iter().zip(gt).filter(|(a, b)| **a || **b).count();
-    if u == 0 { 1.0 } else { i as f64 / u as f64 }
+    if u == 0 {
+        1.0
+    } else {
+        i as f64 / u as f64
+    }
 }
 
 /// (b) Before fine-tuning, the exported segmenter (ADE-initialised 2-class head) gives the
@@ -113,7 +147,9 @@ fn iou(pred: &[bool], gt: &[bool]) -> f64 {
 #[test]
 fn shared_deeplab_at_init_equals_the_walkable_ground_prior() {
     let name = "shared_deeplab_at_init_equals_the_walkable_ground_prior";
-    let Some(src) = shared_deeplab(name) else { return };
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
     let tmp = tempfile::tempdir().unwrap();
     // The prior as `models import` installs it.
     let prior_dir = tmp.path().join("prior");
@@ -126,7 +162,10 @@ fn shared_deeplab_at_init_equals_the_walkable_ground_prior() {
     let c = cfg();
     let dg = read_graph(&src).unwrap();
     let seg_dir = tmp.path().join("seg");
-    export(&src, &c, &dg.tensors, 513).unwrap().save(&seg_dir.join("model.onnx")).unwrap();
+    export(&src, &c, &dg.tensors, 513)
+        .unwrap()
+        .save(&seg_dir.join("model.onnx"))
+        .unwrap();
     manifest("model.onnx", 513).save(&seg_dir).unwrap();
     let sc = SessionConfig::with_threads(2);
     let mut prior = SemanticPriorModel::open(&prior_dir, &sc).unwrap();
@@ -145,7 +184,13 @@ fn shared_deeplab_at_init_equals_the_walkable_ground_prior() {
         let pa: Vec<bool> = a.probability.iter().map(|&v| v > 0.5).collect();
         let pb: Vec<bool> = b.probability.iter().map(|&v| v > 0.5).collect();
         let dmax = max_abs(&a.probability, &b.probability);
-        let dmean = a.probability.iter().zip(&b.probability).map(|(x, y)| (x - y).abs() as f64).sum::<f64>() / a.probability.len() as f64;
+        let dmean = a
+            .probability
+            .iter()
+            .zip(&b.probability)
+            .map(|(x, y)| (x - y).abs() as f64)
+            .sum::<f64>()
+            / a.probability.len() as f64;
         let (ia, ib, agree) = (iou(&pa, &gt), iou(&pb, &gt), iou(&pa, &pb));
         eprintln!("scene {seed} {w}x{h}: prior IoU {ia:.4}, fine-tune start IoU {ib:.4}, masks agree (IoU) {agree:.4}, |dP| mean {dmean:.2e} max {dmax:.3}");
         assert!((ia - ib).abs() <= 1e-3, "{ia} vs {ib}");
@@ -158,7 +203,9 @@ fn shared_deeplab_at_init_equals_the_walkable_ground_prior() {
 #[test]
 fn shared_deeplab_export_matches_candle_forward() {
     let name = "shared_deeplab_export_matches_candle_forward";
-    let Some(src) = shared_deeplab(name) else { return };
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
     let c = cfg();
     let dg = read_graph(&src).unwrap();
     let mut host = dg.tensors.clone();
@@ -177,7 +224,12 @@ fn shared_deeplab_export_matches_candle_forward() {
     let x = scene_input(5, size);
     let xt = Tensor::from_vec(x.clone(), (1, 3, size, size), &Device::Cpu).unwrap();
     let o = deeplab::forward_parts(&c, &p, &xt).unwrap();
-    let want = deeplab::group_logits(&c, &o.ade_logits).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let want = deeplab::group_logits(&c, &o.ade_logits)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
     let r = run_ort(&m, &x, size, &["logits"]);
     let q = deeplab::logit_size(size) as i64;
     assert_eq!(r[0].0, vec![1, 2, q, q]);
@@ -196,11 +248,18 @@ fn shared_deeplab_export_matches_candle_forward() {
     for ((n, _, a), (_, _, b)) in dg.tensors.iter().zip(&di.tensors) {
         assert!(max_abs(a, b) <= 1e-6, "{n}");
     }
-    let r2 = run_ort(&export(&ip, &c, &host, size).unwrap(), &x, size, &["logits"]);
+    let r2 = run_ort(
+        &export(&ip, &c, &host, size).unwrap(),
+        &x,
+        size,
+        &["logits"],
+    );
     let d2 = max_abs(&r2[0].1, &want);
     assert!(d2 <= 1e-3, "export from the imported graph: {d2}");
     let man = manifest("model.onnx", size);
-    let back = freespace_labeller::models::Manifest::parse(&man.to_toml(), Path::new("manifest.toml")).unwrap();
+    let back =
+        freespace_labeller::models::Manifest::parse(&man.to_toml(), Path::new("manifest.toml"))
+            .unwrap();
     assert_eq!(back.role, freespace_labeller::models::Role::Segmenter);
 }
 
@@ -210,9 +269,14 @@ fn shared_deeplab_export_matches_candle_forward() {
 fn deeplab_reading_refuses_other_graphs_and_sizes() {
     let tmp = tempfile::tempdir().unwrap();
     let p = tmp.path().join("cnn.onnx");
-    crate::fixtures::cnn("image", &["feat_a"], 8, 4).save(&p).unwrap();
+    crate::fixtures::cnn("image", &["feat_a"], 8, 4)
+        .save(&p)
+        .unwrap();
     let e = read_graph(&p).unwrap_err().to_string();
-    assert!(e.contains("no Conv with 3 → 32 channels") && e.contains("cnn.onnx"), "{e}");
+    assert!(
+        e.contains("no Conv with 3 → 32 channels") && e.contains("cnn.onnx"),
+        "{e}"
+    );
     let e = export(&p, &cfg(), &[], 320).unwrap_err().to_string();
     assert!(e.contains("8k + 1"), "{e}");
 }

@@ -12,15 +12,20 @@ fn peak_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+            s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| {
+                l.split_whitespace()
+                    .nth(1)
+                    .and_then(|v| v.parse::<f64>().ok())
+            })
         })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let a: Vec<usize> = std::env::args().skip(1).filter_map(|v| v.parse().ok()).collect();
+    let a: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|v| v.parse().ok())
+        .collect();
     let (size, batch, from, iters) = (
         a.first().copied().unwrap_or(321),
         a.get(1).copied().unwrap_or(2),
@@ -32,8 +37,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let p = cfg.init(0)?;
     let mut rng = freespace_train::rng::Rng::new(1);
     let n = batch * 3 * size * size;
-    let x = Tensor::from_vec((0..n).map(|_| rng.uniform() * 2.0 - 1.0).collect::<Vec<f32>>(), (batch, 3, size, size), &Device::Cpu)?;
-    let targets: Vec<u8> = (0..batch * size * size).map(|i| if (i / size) % size > size / 2 { freespace_train::data::FREE } else { 0 }).collect();
+    let x = Tensor::from_vec(
+        (0..n)
+            .map(|_| rng.uniform() * 2.0 - 1.0)
+            .collect::<Vec<f32>>(),
+        (batch, 3, size, size),
+        &Device::Cpu,
+    )?;
+    let targets: Vec<u8> = (0..batch * size * size)
+        .map(|i| {
+            if (i / size) % size > size / 2 {
+                freespace_train::data::FREE
+            } else {
+                0
+            }
+        })
+        .collect();
     println!(
         "size {size} batch {batch} train_from_block {from}: {} of {} parameters trainable",
         p.count_trainable(),

@@ -91,8 +91,24 @@ pub struct ConvSpec {
 }
 
 impl ConvSpec {
-    fn new(name: String, cout: usize, cin: usize, k: usize, stride: usize, dilation: usize, groups: usize) -> Self {
-        Self { name, cout, cin, k, stride, dilation, groups }
+    fn new(
+        name: String,
+        cout: usize,
+        cin: usize,
+        k: usize,
+        stride: usize,
+        dilation: usize,
+        groups: usize,
+    ) -> Self {
+        Self {
+            name,
+            cout,
+            cin,
+            k,
+            stride,
+            dilation,
+            groups,
+        }
     }
     /// The weight's shape `[cout, cin, k, k]`.
     pub fn weight_shape(&self) -> Vec<usize> {
@@ -120,7 +136,15 @@ pub fn convs() -> Vec<ConvSpec> {
     v.push(ConvSpec::new("decoder.pw0".into(), 256, 304, 1, 1, 1, 1));
     v.push(ConvSpec::new("decoder.dw1".into(), 256, 1, 3, 1, 1, 256));
     v.push(ConvSpec::new("decoder.pw1".into(), 256, 256, 1, 1, 1, 1));
-    v.push(ConvSpec::new("classifier".into(), NUM_CLASSES, 256, 1, 1, 1, 1));
+    v.push(ConvSpec::new(
+        "classifier".into(),
+        NUM_CLASSES,
+        256,
+        1,
+        1,
+        1,
+        1,
+    ));
     v
 }
 
@@ -143,7 +167,10 @@ pub const DEFAULT_TRAIN_FROM: usize = 7;
 impl DeeplabConfig {
     /// The walkable-ground classes with the default freezing.
     pub fn new(free_classes: Vec<usize>) -> Self {
-        Self { free_classes, train_from_block: DEFAULT_TRAIN_FROM }
+        Self {
+            free_classes,
+            train_from_block: DEFAULT_TRAIN_FROM,
+        }
     }
 
     /// Whether parameters of `name` (a [`ConvSpec::name`]) are trained.
@@ -170,7 +197,9 @@ impl DeeplabConfig {
             )));
         }
         if let Some(c) = self.free_classes.iter().find(|&&c| c >= NUM_CLASSES) {
-            return Err(TrainError::Config(format!("deeplab: free class {c} is not below {NUM_CLASSES}")));
+            return Err(TrainError::Config(format!(
+                "deeplab: free class {c} is not below {NUM_CLASSES}"
+            )));
         }
         if self.train_from_block > BLOCKS.len() {
             return Err(TrainError::Config(format!(
@@ -191,8 +220,20 @@ impl DeeplabConfig {
         for c in convs() {
             let t = self.trains(&c.name);
             let fan_out = c.cout / c.groups * c.k * c.k;
-            p.add(&format!("{}.weight", c.name), &c.weight_shape(), Init::KaimingFanOut(fan_out.max(1)), &mut rng, t)?;
-            p.add(&format!("{}.bias", c.name), &[c.cout], Init::Zeros, &mut rng, t)?;
+            p.add(
+                &format!("{}.weight", c.name),
+                &c.weight_shape(),
+                Init::KaimingFanOut(fan_out.max(1)),
+                &mut rng,
+                t,
+            )?;
+            p.add(
+                &format!("{}.bias", c.name),
+                &[c.cout],
+                Init::Zeros,
+                &mut rng,
+                t,
+            )?;
         }
         Ok(p)
     }
@@ -207,7 +248,10 @@ impl DeeplabConfig {
                 .find(|(k, _, _)| k == n)
                 .ok_or_else(|| TrainError::MissingParam(n.clone()))?;
             if s.as_slice() != v.dims() {
-                return Err(TrainError::Checkpoint(format!("{n}: shape {s:?}, the network needs {:?}", v.dims())));
+                return Err(TrainError::Checkpoint(format!(
+                    "{n}: shape {s:?}, the network needs {:?}",
+                    v.dims()
+                )));
             }
             v.set(&Tensor::from_vec(d.clone(), s.as_slice(), &Device::Cpu)?)?;
         }
@@ -217,7 +261,7 @@ impl DeeplabConfig {
 
 /// Checks an input size: `S = 8k + 1`, at least 33.
 pub fn check_size(size: usize) -> Result<(), TrainError> {
-    if size < 33 || (size - 1) % 8 != 0 {
+    if size < 33 || !(size - 1).is_multiple_of(8) {
         return Err(TrainError::Config(format!(
             "deeplab input size must be 8k + 1 and at least 33 (e.g. 321, 385, 513); got {size}"
         )));
@@ -233,7 +277,11 @@ pub fn logit_size(size: usize) -> usize {
 fn weights(p: &Params, name: &str, trained: bool) -> Result<(Tensor, Tensor), TrainError> {
     let w = p.get(&format!("{name}.weight"))?;
     let b = p.get(&format!("{name}.bias"))?;
-    Ok(if trained { (w.clone(), b.clone()) } else { (w.detach(), b.detach()) })
+    Ok(if trained {
+        (w.clone(), b.clone())
+    } else {
+        (w.detach(), b.detach())
+    })
 }
 
 /// Every `s`-th element of dimension `dim` starting at 0, `n` of them (differentiable: a
@@ -252,7 +300,12 @@ fn subsample(x: &Tensor, dim: usize, s: usize, n: usize) -> candle_core::Result<
 
 /// The `k·k` shifted (and strided) copies of `x` `[A, C, H, W]` padded by `d·(k−1)/2`, each
 /// `[A, C, ho, wo]`, in kernel row-major order.
-fn shifts(x: &Tensor, k: usize, s: usize, d: usize) -> candle_core::Result<(Vec<Tensor>, usize, usize)> {
+fn shifts(
+    x: &Tensor,
+    k: usize,
+    s: usize,
+    d: usize,
+) -> candle_core::Result<(Vec<Tensor>, usize, usize)> {
     let (_, _, h, w) = x.dims4()?;
     let pad = d * (k - 1) / 2;
     let xp = x.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?;
@@ -261,7 +314,9 @@ fn shifts(x: &Tensor, k: usize, s: usize, d: usize) -> candle_core::Result<(Vec<
     let mut out = Vec::with_capacity(k * k);
     for ky in 0..k {
         for kx in 0..k {
-            let t = xp.narrow(2, ky * d, s * (ho - 1) + 1)?.narrow(3, kx * d, s * (wo - 1) + 1)?;
+            let t = xp
+                .narrow(2, ky * d, s * (ho - 1) + 1)?
+                .narrow(3, kx * d, s * (wo - 1) + 1)?;
             let t = subsample(&subsample(&t, 2, s, ho)?, 3, s, wo)?;
             out.push(t);
         }
@@ -274,14 +329,30 @@ fn shifts(x: &Tensor, k: usize, s: usize, d: usize) -> candle_core::Result<(Vec<
 /// forward and the backward (candle's grouped `conv2d` runs one convolution per channel, and the
 /// shifted-copies formulation of `ops::depthwise3x3` allocates `k²` copies in both passes: this
 /// is about 10× faster at DeepLab's sizes and needs no extra memory). f32 and f64.
-pub fn depthwise(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> candle_core::Result<Tensor> {
+pub fn depthwise(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    s: usize,
+    d: usize,
+) -> candle_core::Result<Tensor> {
     let k = w.dim(3)?;
     let (_, c, _, _) = x.dims4()?;
     if w.dims() != [c, 1, k, k] || b.dims() != [c] {
-        candle_core::bail!("depthwise: weight {:?} / bias {:?} for {c} channels", w.dims(), b.dims());
+        candle_core::bail!(
+            "depthwise: weight {:?} / bias {:?} for {c} channels",
+            w.dims(),
+            b.dims()
+        );
     }
-    let op = DwConv { s, d, pad: d * (k - 1) / 2, k };
-    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, op)
+    let op = DwConv {
+        s,
+        d,
+        pad: d * (k - 1) / 2,
+        k,
+    };
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, op)
 }
 
 /// The depth-wise convolution op (see [`depthwise`]).
@@ -339,6 +410,8 @@ impl DwConv {
         (iy >= 0 && (iy as usize) < g.h).then_some(iy as usize)
     }
 
+    // Index arithmetic over strided rows is the point here.
+    #[allow(clippy::needless_range_loop)]
     fn fwd<T: candle_core::WithDType>(&self, g: &DwGeom, x: &[T], w: &[T], b: &[T]) -> Vec<T> {
         let (k, s, d, pad) = (self.k, self.s, self.d, self.pad);
         let mut out = vec![T::zero(); g.b * g.c * g.ho * g.wo];
@@ -352,7 +425,9 @@ impl DwConv {
                         let wv = w[(ci * k + ky) * k + kx];
                         let (lo, hi) = self.cols(g, kx);
                         for oy in 0..g.ho {
-                            let Some(iy) = self.row(g, oy, ky) else { continue };
+                            let Some(iy) = self.row(g, oy, ky) else {
+                                continue;
+                            };
                             let orow = &mut oo[oy * g.wo..(oy + 1) * g.wo];
                             let xrow = &xo[iy * g.w..(iy + 1) * g.w];
                             for ox in lo..hi {
@@ -366,7 +441,14 @@ impl DwConv {
         out
     }
 
-    fn bwd_host<T: candle_core::WithDType>(&self, g: &DwGeom, x: &[T], w: &[T], gr: &[T]) -> (Vec<T>, Vec<T>, Vec<T>) {
+    #[allow(clippy::needless_range_loop)]
+    fn bwd_host<T: candle_core::WithDType>(
+        &self,
+        g: &DwGeom,
+        x: &[T],
+        w: &[T],
+        gr: &[T],
+    ) -> (Vec<T>, Vec<T>, Vec<T>) {
         let (k, s, d, pad) = (self.k, self.s, self.d, self.pad);
         let mut gx = vec![T::zero(); x.len()];
         let mut gw = vec![T::zero(); w.len()];
@@ -388,7 +470,9 @@ impl DwConv {
                         let (lo, hi) = self.cols(g, kx);
                         let mut sw = T::zero();
                         for oy in 0..g.ho {
-                            let Some(iy) = self.row(g, oy, ky) else { continue };
+                            let Some(iy) = self.row(g, oy, ky) else {
+                                continue;
+                            };
                             let grow = &go[oy * g.wo..(oy + 1) * g.wo];
                             let xrow = &xo[iy * g.w..(iy + 1) * g.w];
                             let gxrow = &mut gxo[iy * g.w..(iy + 1) * g.w];
@@ -483,7 +567,13 @@ impl candle_core::CustomOp3 for DwConv {
 
 /// Full `k×k` convolution (groups 1) as im2col: shifted copies `[B, Cin·k², N]` times `w`
 /// `[Cout, Cin·k²]` (columns in the weight's `(cin, ky, kx)` order).
-pub fn conv_full(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> candle_core::Result<Tensor> {
+pub fn conv_full(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    s: usize,
+    d: usize,
+) -> candle_core::Result<Tensor> {
     let (bsz, cin, _, _) = x.dims4()?;
     let (cout, _, k, _) = w.dims4()?;
     let (sh, ho, wo) = shifts(x, k, s, d)?;
@@ -493,7 +583,10 @@ pub fn conv_full(x: &Tensor, w: &Tensor, b: &Tensor, s: usize, d: usize) -> cand
         .map(|t| t.contiguous()?.reshape((bsz, cin, 1, n)))
         .collect::<candle_core::Result<_>>()?;
     let cols = Tensor::cat(&parts, 2)?.reshape((bsz, cin * k * k, n))?;
-    let wm = w.reshape((1, cout, cin * k * k))?.broadcast_as((bsz, cout, cin * k * k))?.contiguous()?;
+    let wm = w
+        .reshape((1, cout, cin * k * k))?
+        .broadcast_as((bsz, cout, cin * k * k))?
+        .contiguous()?;
     let y = wm.matmul(&cols)?.broadcast_add(&b.reshape((1, cout, 1))?)?;
     y.reshape((bsz, cout, ho, wo))
 }
@@ -529,8 +622,18 @@ impl candle_core::CustomOp1 for Relu6 {
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::CpuStorage as S;
         let out = match s {
-            S::F32(v) => S::F32(contiguous_slice(v, l)?.iter().map(|&x| x.clamp(0.0, 6.0)).collect()),
-            S::F64(v) => S::F64(contiguous_slice(v, l)?.iter().map(|&x| x.clamp(0.0, 6.0)).collect()),
+            S::F32(v) => S::F32(
+                contiguous_slice(v, l)?
+                    .iter()
+                    .map(|&x| x.clamp(0.0, 6.0))
+                    .collect(),
+            ),
+            S::F64(v) => S::F64(
+                contiguous_slice(v, l)?
+                    .iter()
+                    .map(|&x| x.clamp(0.0, 6.0))
+                    .collect(),
+            ),
             _ => candle_core::bail!("relu6: f32 or f64"),
         };
         Ok((out, l.shape().clone()))
@@ -549,7 +652,11 @@ impl candle_core::CustomOp1 for Relu6 {
 pub fn align_corners_matrix(n_in: usize, n_out: usize) -> Vec<f32> {
     let mut m = vec![0f32; n_in * n_out];
     for o in 0..n_out {
-        let src = if n_out > 1 { o as f64 * (n_in - 1) as f64 / (n_out - 1) as f64 } else { 0.0 };
+        let src = if n_out > 1 {
+            o as f64 * (n_in - 1) as f64 / (n_out - 1) as f64
+        } else {
+            0.0
+        };
         let i0 = (src.floor() as usize).min(n_in - 1);
         let i1 = (i0 + 1).min(n_in - 1);
         let f = (src - i0 as f64) as f32;
@@ -571,7 +678,10 @@ pub fn resize_align_corners(x: &Tensor, oh: usize, ow: usize) -> candle_core::Re
     let y = x.reshape((b * c * h, w))?.matmul(&rx.t()?)?;
     let y = y.reshape((b * c, h, ow))?.transpose(1, 2)?.contiguous()?;
     let y = y.reshape((b * c * ow, h))?.matmul(&ry.t()?)?;
-    y.reshape((b * c, ow, oh))?.transpose(1, 2)?.contiguous()?.reshape((b, c, oh, ow))
+    y.reshape((b * c, ow, oh))?
+        .transpose(1, 2)?
+        .contiguous()?
+        .reshape((b, c, oh, ow))
 }
 
 /// What [`forward_parts`] returns.
@@ -586,7 +696,9 @@ pub struct Outputs {
 pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outputs, TrainError> {
     let (_, _, h, w) = x.dims4()?;
     if h != w {
-        return Err(TrainError::Config(format!("deeplab input must be square, got {h}x{w}")));
+        return Err(TrainError::Config(format!(
+            "deeplab input must be square, got {h}x{w}"
+        )));
     }
     check_size(h)?;
     let specs = convs();
@@ -620,7 +732,13 @@ pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outp
     let pooled = y.mean_keepdim(2)?.mean_keepdim(3)?;
     let pool = conv(&pooled, spec("aspp.pool")?, p, true)?.relu()?;
     let pool = pool.broadcast_as(a.shape())?.contiguous()?;
-    let a = conv(&Tensor::cat(&[&pool, &a], 1)?, spec("aspp.project")?, p, true)?.relu()?;
+    let a = conv(
+        &Tensor::cat(&[&pool, &a], 1)?,
+        spec("aspp.project")?,
+        p,
+        true,
+    )?
+    .relu()?;
     let (_, _, lh, lw) = low.dims4()?;
     debug_assert!(fh <= lh && fw <= lw);
     let a = resize_align_corners(&a, lh, lw)?;
@@ -631,7 +749,10 @@ pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outp
     let z = conv(&z, spec("decoder.dw1")?, p, true)?.relu()?;
     let features = conv(&z, spec("decoder.pw1")?, p, true)?.relu()?;
     let ade_logits = conv(&features, spec("classifier")?, p, true)?;
-    Ok(Outputs { features, ade_logits })
+    Ok(Outputs {
+        features,
+        ade_logits,
+    })
 }
 
 fn log_sum_exp_dim1(x: &Tensor) -> candle_core::Result<Tensor> {
@@ -670,7 +791,6 @@ pub fn free_probability(logits2: &Tensor) -> Result<Tensor, TrainError> {
     Ok(p.squeeze(1)?.to_dtype(DType::F32)?)
 }
 
-
 /// Symmetric range (`[0,1]` → `[-1,1]`, i.e. `byte / 127.5 − 1`) in place.
 pub fn symmetric(chw: &mut [f32]) {
     for v in chw {
@@ -706,12 +826,16 @@ impl DeeplabTask<'_> {
         let mut x = Vec::with_capacity(items.len() * 3 * self.size * self.size);
         let mut m = Vec::with_capacity(items.len() * self.size * self.size);
         for s in items {
-            let (mut img, t) = crate::data::view(s, self.size, aug, crate::data::Fit::Letterbox, rng);
+            let (mut img, t) =
+                crate::data::view(s, self.size, aug, crate::data::Fit::Letterbox, rng);
             symmetric(&mut img);
             x.extend(img);
             m.extend(t);
         }
-        Ok((Tensor::from_vec(x, (items.len(), 3, self.size, self.size), &Device::Cpu)?, m))
+        Ok((
+            Tensor::from_vec(x, (items.len(), 3, self.size, self.size), &Device::Cpu)?,
+            m,
+        ))
     }
 }
 
@@ -722,16 +846,28 @@ impl crate::trainer::Task for DeeplabTask<'_> {
     fn val_len(&self) -> usize {
         self.val.len()
     }
-    fn train_batch(&self, p: &Params, idx: &[usize], rng: &mut Rng) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
-        let items: Vec<&crate::data::Sample> = idx.iter().filter_map(|&i| self.train.get(i)).collect();
+    fn train_batch(
+        &self,
+        p: &Params,
+        idx: &[usize],
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
+        let items: Vec<&crate::data::Sample> =
+            idx.iter().filter_map(|&i| self.train.get(i)).collect();
         let (x, m) = self.input(&items, self.aug, rng)?;
         Ok((forward(self.cfg, p, &x)?, m, self.size))
     }
     fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
-        let s = self.val.get(i).ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
+        let s = self
+            .val
+            .get(i)
+            .ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
         let (x, m) = self.input(&[s], crate::data::Augment::NONE, &mut Rng::new(0))?;
         let logits = forward(self.cfg, p, &x)?;
-        Ok((crate::trainer::predict_mask(&logits, self.size, self.size, 1)?, m))
+        Ok((
+            crate::trainer::predict_mask(&logits, self.size, self.size, 1)?,
+            m,
+        ))
     }
 }
 
@@ -742,13 +878,29 @@ mod tests {
     use crate::trainer::{train, TrainConfig};
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
     }
 
     fn randn(shape: &[usize], seed: u64) -> Tensor {
         let mut rng = Rng::new(seed);
         let n: usize = shape.iter().product();
-        Tensor::from_vec((0..n).map(|_| rng.normal() as f64).collect::<Vec<_>>(), shape, &Device::Cpu).unwrap()
+        Tensor::from_vec(
+            (0..n).map(|_| rng.normal() as f64).collect::<Vec<_>>(),
+            shape,
+            &Device::Cpu,
+        )
+        .unwrap()
     }
 
     #[test]
@@ -779,14 +931,30 @@ mod tests {
 
     /// Central-difference check of every input's gradient of `sum(f(inputs) * r)` (f64).
     fn check_grads(inputs: &[Tensor], f: &dyn Fn(&[Tensor]) -> Tensor) {
-        let vars: Vec<candle_core::Var> = inputs.iter().map(|t| candle_core::Var::from_tensor(t).unwrap()).collect();
+        let vars: Vec<candle_core::Var> = inputs
+            .iter()
+            .map(|t| candle_core::Var::from_tensor(t).unwrap())
+            .collect();
         let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
         let y = f(&ts);
         let r = randn(y.dims(), 99);
-        let obj = |xs: &[Tensor]| (f(xs) * &r).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap();
+        let obj = |xs: &[Tensor]| {
+            (f(xs) * &r)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        };
         let g = (y * &r).unwrap().sum_all().unwrap().backward().unwrap();
         for (i, v) in vars.iter().enumerate() {
-            let ga: Vec<f64> = g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let ga: Vec<f64> = g
+                .get(v.as_tensor())
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
             let base: Vec<f64> = inputs[i].flatten_all().unwrap().to_vec1().unwrap();
             for j in 0..base.len() {
                 let at = |e: f64| {
@@ -797,7 +965,11 @@ mod tests {
                     obj(&xs)
                 };
                 let num = (at(1e-5) - at(-1e-5)) / 2e-5;
-                assert!((num - ga[j]).abs() < 1e-6 * (1.0 + num.abs()), "input {i} element {j}: {num} vs {}", ga[j]);
+                assert!(
+                    (num - ga[j]).abs() < 1e-6 * (1.0 + num.abs()),
+                    "input {i} element {j}: {num} vs {}",
+                    ga[j]
+                );
             }
         }
     }
@@ -805,19 +977,32 @@ mod tests {
     #[test]
     fn strided_dilated_conv_gradients_are_numeric() {
         for (s, d) in [(2, 1), (1, 2)] {
-            check_grads(&[randn(&[2, 2, 5, 6], 9), randn(&[2, 1, 3, 3], 7), randn(&[2], 8)], &|t| {
-                depthwise(&t[0], &t[1], &t[2], s, d).unwrap()
-            });
-            check_grads(&[randn(&[1, 2, 5, 5], 3), randn(&[3, 2, 3, 3], 4), randn(&[3], 5)], &|t| {
-                conv_full(&t[0], &t[1], &t[2], s, d).unwrap()
-            });
+            check_grads(
+                &[
+                    randn(&[2, 2, 5, 6], 9),
+                    randn(&[2, 1, 3, 3], 7),
+                    randn(&[2], 8),
+                ],
+                &|t| depthwise(&t[0], &t[1], &t[2], s, d).unwrap(),
+            );
+            check_grads(
+                &[
+                    randn(&[1, 2, 5, 5], 3),
+                    randn(&[3, 2, 3, 3], 4),
+                    randn(&[3], 5),
+                ],
+                &|t| conv_full(&t[0], &t[1], &t[2], s, d).unwrap(),
+            );
         }
     }
 
     #[test]
     fn align_corners_matches_onnx_rule() {
         // 2 → 3 with align_corners: the middle sample is the mean of the ends.
-        assert_eq!(align_corners_matrix(2, 3), vec![1.0, 0.0, 0.5, 0.5, 0.0, 1.0]);
+        assert_eq!(
+            align_corners_matrix(2, 3),
+            vec![1.0, 0.0, 0.5, 0.5, 0.0, 1.0]
+        );
         // 1 → n broadcasts.
         assert!(align_corners_matrix(1, 4).iter().all(|&v| v == 1.0));
         let m = align_corners_matrix(65, 129);
@@ -829,13 +1014,24 @@ mod tests {
     #[test]
     fn grouped_logits_give_the_summed_class_probability() {
         let cfg = DeeplabConfig::new(vec![4, 7, 29]);
-        let z = randn(&[1, NUM_CLASSES, 2, 3], 4).to_dtype(DType::F32).unwrap();
+        let z = randn(&[1, NUM_CLASSES, 2, 3], 4)
+            .to_dtype(DType::F32)
+            .unwrap();
         let g = group_logits(&cfg, &z).unwrap();
-        let p = free_probability(&g).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let p = free_probability(&g)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let sm = crate::ops::softmax_last(&z.permute((0, 2, 3, 1)).unwrap()).unwrap();
         let sm = sm.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (px, &pf) in p.iter().enumerate() {
-            let s: f32 = cfg.free_classes.iter().map(|&c| sm[px * NUM_CLASSES + c]).sum();
+            let s: f32 = cfg
+                .free_classes
+                .iter()
+                .map(|&c| sm[px * NUM_CLASSES + c])
+                .sum();
             assert!((s - pf).abs() < 1e-6, "{s} vs {pf}");
         }
     }
@@ -847,7 +1043,11 @@ mod tests {
         assert_eq!(logit_size(513), 129);
         let cfg = DeeplabConfig::new(vec![4]);
         assert!(!cfg.trains("backbone.conv0") && !cfg.trains("backbone.block6.dw"));
-        assert!(cfg.trains("backbone.block7.expand") && cfg.trains("classifier") && cfg.trains("aspp.pool"));
+        assert!(
+            cfg.trains("backbone.block7.expand")
+                && cfg.trains("classifier")
+                && cfg.trains("aspp.pool")
+        );
         let p = cfg.init(0).unwrap();
         // The graph's 2,3xx,xxx float weights: every conv weight and bias.
         assert_eq!(p.iter().count(), 2 * convs().len());
@@ -860,12 +1060,24 @@ mod tests {
                 let (w, h) = (40, 30);
                 let rgb = (0..w * h)
                     .flat_map(|i| {
-                        let v = if i / w >= h / 2 { 220 } else { 30 + (k * 9 % 40) as u8 };
+                        let v = if i / w >= h / 2 {
+                            220
+                        } else {
+                            30 + (k * 9 % 40) as u8
+                        };
                         [v, v / 2 + 20, v]
                     })
                     .collect();
-                let mask = (0..w * h).map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 }).collect();
-                Sample { stem: format!("s{k}"), rgb, target: mask, width: w, height: h }
+                let mask = (0..w * h)
+                    .map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 })
+                    .collect();
+                Sample {
+                    stem: format!("s{k}"),
+                    rgb,
+                    target: mask,
+                    width: w,
+                    height: h,
+                }
             })
             .collect()
     }
@@ -875,7 +1087,13 @@ mod tests {
         let mut cfg = DeeplabConfig::new(vec![1, 5]);
         cfg.train_from_block = 14;
         let data = toy(4);
-        let task = DeeplabTask { cfg: &cfg, train: &data, val: &data[..2], size: 33, aug: Augment::TRAIN };
+        let task = DeeplabTask {
+            cfg: &cfg,
+            train: &data,
+            val: &data[..2],
+            size: 33,
+            aug: Augment::TRAIN,
+        };
         let dir = tempfile::tempdir().unwrap();
         let tc = TrainConfig {
             epochs: 4,
@@ -894,16 +1112,35 @@ mod tests {
         let p = cfg.init(3).unwrap();
         let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
         assert!(s.epochs[3].loss < s.epochs[0].loss, "{:?}", s.epochs);
-        let frozen = p.get("backbone.block2.dw.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let frozen = p
+            .get("backbone.block2.dw.weight")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         let fresh = cfg.init(3).unwrap();
-        let orig = fresh.get("backbone.block2.dw.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let orig = fresh
+            .get("backbone.block2.dw.weight")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(frozen, orig, "a frozen block moved");
         // Two epochs, then resume to four: the same weights as four in one go.
-        let tc2 = TrainConfig { stop_after: Some(2), checkpoint_dir: dir.path().join("b"), ..tc.clone() };
+        let tc2 = TrainConfig {
+            stop_after: Some(2),
+            checkpoint_dir: dir.path().join("b"),
+            ..tc.clone()
+        };
         let q = cfg.init(3).unwrap();
         train(&task, &q, &tc2, false, &mut |_| {}).unwrap();
         let q2 = cfg.init(99).unwrap();
-        let tc3 = TrainConfig { stop_after: None, ..tc2 };
+        let tc3 = TrainConfig {
+            stop_after: None,
+            ..tc2
+        };
         let r = train(&task, &q2, &tc3, true, &mut |_| {}).unwrap();
         assert_eq!(r.epochs.len(), 2);
         for ((n, _, x), (_, _, y)) in p.to_host().unwrap().iter().zip(&q2.to_host().unwrap()) {
@@ -911,7 +1148,10 @@ mod tests {
         }
         // Same seed, same losses.
         let again = cfg.init(3).unwrap();
-        let tc4 = TrainConfig { checkpoint_dir: dir.path().join("c"), ..tc };
+        let tc4 = TrainConfig {
+            checkpoint_dir: dir.path().join("c"),
+            ..tc
+        };
         let s2 = train(&task, &again, &tc4, false, &mut |_| {}).unwrap();
         for (a, b) in s.epochs.iter().zip(&s2.epochs) {
             assert_eq!(a.loss, b.loss);

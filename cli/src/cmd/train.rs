@@ -27,6 +27,11 @@ pub enum Arch {
     /// SegFormer-style MLP head on a frozen ONNX `cnn_map` features model (`--features`,
     /// default efficientnet_lite0: feat_s8/s16/s32), features cached once per image view.
     FrozenHead,
+    /// DeepLabV3-MobileNetV2 fine-tuned from its ADE20K weights (`--base`, the
+    /// `models import`ed prior), 2-class head initialised to the walkable-ground prior;
+    /// letterboxed, `--size` 8k + 1 (321, 513).
+    #[value(name = "deeplabv3-ade")]
+    DeeplabV3Ade,
 }
 
 /// `--fit`.
@@ -146,6 +151,14 @@ pub struct TrainArgs {
     pub(crate) features: String,
     #[command(flatten)]
     pub(crate) models: ModelsDir,
+    /// deeplabv3-ade: the ADE20K DeepLab model folder (in --models) whose weights start the
+    /// fine-tuning.
+    #[arg(long, default_value = "deeplabv3_ade20k")]
+    pub(crate) base: String,
+    /// deeplabv3-ade: first trainable backbone block (0–17; earlier blocks are frozen, no
+    /// backward through them).
+    #[arg(long, default_value_t = freespace_train::deeplab::DEFAULT_TRAIN_FROM)]
+    pub(crate) train_from_block: usize,
     /// frozen-head: cached views per training image (1 plain, 1 flipped, the rest
     /// scale-crop + colour jitter + random flip).
     #[arg(long, default_value_t = 4)]
@@ -188,6 +201,8 @@ impl TrainArgs {
             predict_out: None,
             export_only: false,
             features: "efficientnet_lite0".into(),
+            base: "deeplabv3_ade20k".into(),
+            train_from_block: freespace_train::deeplab::DEFAULT_TRAIN_FROM,
             models: ModelsDir::default(),
             views: 4,
             head_dim: 256,
@@ -213,6 +228,22 @@ pub fn run(a: TrainArgs) -> Result<()> {
     if a.ade_head && a.arch != Arch::SegformerB0 {
         bail!("--ade-head applies to --arch segformer-b0 (the frozen head has no pretrained classifier)");
     }
+    let deeplab_base = if a.arch == Arch::DeeplabV3Ade {
+        freespace_train::deeplab::check_size(a.size).map_err(|e| anyhow::anyhow!("--size: {e}"))?;
+        if a.fit == FitArg::Stretch {
+            bail!("--arch deeplabv3-ade trains letterboxed, as its prior's input policy; drop --fit stretch");
+        }
+        if a.init.is_some() {
+            bail!("--init is for segformer-b0; --arch deeplabv3-ade starts from --base");
+        }
+        // The base model is read (and its graph checked) before any photo is.
+        Some(
+            freespace_onnx::deeplab::open_base(&a.models.dir().join(&a.base))
+                .map_err(anyhow::Error::msg)?,
+        )
+    } else {
+        None
+    };
     if a.arch == Arch::FrozenHead {
         // The features model must serve --size before any photo is read.
         frozen_head::check(&a.models.dir().join(&a.features), a.size)?;
@@ -279,6 +310,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     );
     if a.arch == Arch::FrozenHead {
         return run_frozen_head(&a, &train, &val, &out_dir, &ckpt);
+    }
+    if let Some(base) = &deeplab_base {
+        return run_deeplab(&a, base, &train, &val, &out_dir, &ckpt);
     }
 
     let cfg = if a.ade_head {
@@ -472,6 +506,51 @@ fn run_frozen_head(
 
 /// Segments every photo in `images` with the model folder `model_dir` (through the server's
 /// `SegmenterModel`, i.e. exactly as `freespace serve` would) and writes 0/255 masks.
+/// `--arch deeplabv3-ade`: fine-tunes the ADE20K DeepLab from `base` and exports it by
+/// rewriting the base graph (`freespace_onnx::deeplab`).
+fn run_deeplab(
+    a: &TrainArgs,
+    base: &freespace_onnx::deeplab::DeeplabBase,
+    train: &[data::Sample],
+    val: &[data::Sample],
+    out_dir: &Path,
+    ckpt: &Path,
+) -> Result<()> {
+    use freespace_train::deeplab::{DeeplabConfig, DeeplabTask};
+    let cfg = DeeplabConfig {
+        free_classes: base.free_classes.clone(),
+        train_from_block: a.train_from_block,
+    };
+    let p = cfg.load(&base.tensors)?;
+    eprintln!(
+        "DeepLabV3-ADE from {}: {} of {} parameters trainable (blocks {}+, ASPP, decoder, classifier); free = ADE20K classes {:?}",
+        base.onnx.display(),
+        p.count_trainable(),
+        p.iter().map(|(_, v)| v.elem_count()).sum::<usize>(),
+        a.train_from_block,
+        cfg.free_classes
+    );
+    if !a.export_only {
+        let task = DeeplabTask {
+            cfg: &cfg,
+            train,
+            val,
+            size: a.size,
+            aug: Augment::TRAIN,
+        };
+        run_training(&task, &p, &train_config(a, ckpt, "deeplabv3-ade"), a.resume)?;
+    }
+    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
+        .context("loading the best checkpoint")?;
+    let manifest =
+        freespace_onnx::deeplab::export_folder(base, &cfg, &p.to_host()?, a.size, &a.out)?;
+    println!("wrote {} and {}", a.out.display(), manifest.display());
+    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
+        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
+    }
+    Ok(())
+}
+
 pub fn predict_dir(model_dir: &Path, images: &Path, out: &Path, threads: usize) -> Result<()> {
     use freespace_labeller::models::SegmenterModel;
     use freespace_labeller::runtime::SessionConfig;
