@@ -299,3 +299,151 @@ fn segformer_ade_head_starts_from_an_ade20k_classifier() {
     let photo = render(&SceneParams { seed: 7, width: 160, height: 120, ..SceneParams::default() }).rgb;
     assert_eq!(seg.predict(&photo).expect("predict").probability.len(), 160 * 120);
 }
+
+fn deeplab_args<'a>(
+    models: &'a str,
+    images: &'a str,
+    masks: &'a str,
+    out: &'a str,
+    size: &'a str,
+) -> Vec<&'a str> {
+    vec![
+        "train",
+        "--arch",
+        "deeplabv3-ade",
+        "--models",
+        models,
+        "--images",
+        images,
+        "--masks",
+        masks,
+        "--out",
+        out,
+        "--size",
+        size,
+    ]
+}
+
+/// `--arch deeplabv3-ade` refuses a size that is not 8k + 1, a missing base folder and a base
+/// that is not the ADE20K DeepLab, each in one line and before any photo is read.
+#[test]
+fn deeplab_bad_size_and_bad_base_are_refused_before_any_photo_is_read() {
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    let (m, nope, out) = (
+        s(&models),
+        s(&t.path().join("nope")),
+        s(&t.path().join("out/model.onnx")),
+    );
+    let o = freespace(&deeplab_args(&m, &nope, &nope, &out, "224"));
+    let e = text(&o);
+    assert!(
+        !o.status.success() && e.contains("8k + 1") && e.contains("got 224"),
+        "{e}"
+    );
+    let o = freespace(&deeplab_args(&m, &nope, &nope, &out, "321"));
+    let e = text(&o);
+    assert!(
+        !o.status.success() && e.contains("deeplab base model") && e.contains("deeplabv3_ade20k"),
+        "{e}"
+    );
+    // A features folder with another network.
+    features_folder(
+        &models.join("deeplabv3_ade20k"),
+        SizePolicy::Fixed {
+            width: 513,
+            height: 513,
+        },
+    );
+    let o = freespace(&deeplab_args(&m, &nope, &nope, &out, "321"));
+    let e = text(&o);
+    assert!(
+        !o.status.success() && e.contains("no Conv with 3 → 32 channels"),
+        "{e}"
+    );
+}
+
+/// With the shared DeepLab: a one-epoch fine-tune at 65² on procedural scenes, resumed to two
+/// epochs, exports a letterboxing segmenter folder that `--predict` runs.
+#[test]
+fn deeplab_fine_tunes_resumes_exports_and_predicts() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/models/deeplabv3_mnv2_ade20k.onnx");
+    if !src.is_file() {
+        eprintln!(
+            "SKIP deeplab_fine_tunes_resumes_exports_and_predicts: ../shared/models is absent"
+        );
+        return;
+    }
+    if !freespace_labeller::runtime::available_or_skip(
+        "deeplab_fine_tunes_resumes_exports_and_predicts",
+    ) {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    let mut man = presets::deeplab_prior();
+    man.file = src.clone();
+    man.save(&models.join("deeplabv3_ade20k"))
+        .expect("manifest");
+    scenes(t.path(), 3);
+    let (m, images, masks) = (
+        s(&models),
+        s(&t.path().join("images")),
+        s(&t.path().join("masks")),
+    );
+    let out = s(&t.path().join("out/model.onnx"));
+    let pred = s(&t.path().join("pred"));
+    let mut a = deeplab_args(&m, &images, &masks, &out, "65");
+    a.extend([
+        "--epochs",
+        "2",
+        "--stop-after",
+        "1",
+        "--batch",
+        "2",
+        "--lr",
+        "0.001",
+        "--threads",
+        "1",
+    ]);
+    let o = freespace(&a);
+    assert!(o.status.success(), "{}", text(&o));
+    let mut b = deeplab_args(&m, &images, &masks, &out, "65");
+    b.extend([
+        "--epochs",
+        "2",
+        "--resume",
+        "--batch",
+        "2",
+        "--lr",
+        "0.001",
+        "--threads",
+        "1",
+        "--predict",
+        &images,
+        "--predict-out",
+        &pred,
+    ]);
+    let o = freespace(&b);
+    let e = text(&o);
+    assert!(
+        o.status.success() && e.contains("epoch   2") && !e.contains("epoch   1:"),
+        "{e}"
+    );
+    let man = Manifest::load(&t.path().join("out")).expect("manifest");
+    assert_eq!(man.input.fit, Fit::Letterbox);
+    assert_eq!(
+        man.input.size,
+        SizePolicy::Fixed {
+            width: 65,
+            height: 65
+        }
+    );
+    for i in 0..3 {
+        let p = image::open(t.path().join(format!("pred/s{i}.png")))
+            .expect("prediction")
+            .to_luma8();
+        assert_eq!((p.width(), p.height()), (160, 120));
+    }
+}
