@@ -755,24 +755,11 @@ pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outp
     })
 }
 
-fn log_sum_exp_dim1(x: &Tensor) -> candle_core::Result<Tensor> {
-    let m = x.max_keepdim(1)?.detach();
-    x.broadcast_sub(&m)?.exp()?.sum_keepdim(1)?.log()? + m
-}
-
 /// The free-space logits `[B, 2, h, w]` (class 0 = not free, 1 = free) from 151-class logits:
 /// a log-sum-exp over each class group, so their 2-way softmax is the summed ADE20K
 /// probability of the group.
 pub fn group_logits(cfg: &DeeplabConfig, ade: &Tensor) -> Result<Tensor, TrainError> {
-    let k = ade.dim(1)?;
-    let free: Vec<u32> = cfg.free_classes.iter().map(|&c| c as u32).collect();
-    let other: Vec<u32> = (0..k as u32).filter(|c| !free.contains(c)).collect();
-    let dev = ade.device();
-    let fi = Tensor::from_vec(free.clone(), free.len(), dev)?;
-    let oi = Tensor::from_vec(other.clone(), other.len(), dev)?;
-    let f = log_sum_exp_dim1(&ade.index_select(&fi, 1)?)?;
-    let o = log_sum_exp_dim1(&ade.index_select(&oi, 1)?)?;
-    Ok(Tensor::cat(&[&o, &f], 1)?)
+    Ok(crate::ops::group_logits(ade, &cfg.free_classes)?)
 }
 
 /// Free-space logits `[B, 2, S, S]` at the input size (the grouped logits resized with
