@@ -241,6 +241,12 @@ pub struct PipelineOutput {
     pub ground: Option<GroundFit>,
     /// Human-readable notes: fallbacks taken and why.
     pub notes: Vec<String>,
+    /// The per-pixel free-space score the mask was decided from (row-major, in [0, 1]), where
+    /// the mode has one: the default mode with a semantic prior, whose score fuses the prior
+    /// with the superpixels' geometric likelihood and is thresholded at `cues.threshold` with
+    /// hysteresis before post-processing. `None` in the other modes, which decide whole
+    /// superpixels (cluster membership, veto and accept rules).
+    pub score: Option<Vec<f32>>,
 }
 
 /// Runs the pipeline on one image.
@@ -340,6 +346,7 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         }
     }
     let mut raw_mask = sp.labels.select(&free);
+    let mut fused_score = None;
     // With a semantic prior the decision is made per pixel: the segmenter's boundaries are
     // sharper than superpixels; geometry enters through its per-superpixel likelihood.
     if let (Mode::Geometric, Some(sem)) = (p.mode, input.semantic_prior) {
@@ -368,6 +375,7 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
             })
             .collect();
         raw_mask = hysteresis(w, h, &score, p.cues.threshold, p.cues.hysteresis_low.min(p.cues.threshold));
+        fused_score = Some(score);
     }
     let mask = match p.mode {
         Mode::Geometric => {
@@ -389,6 +397,7 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         free_superpixels: free,
         ground,
         notes,
+        score: fused_score,
     })
 }
 

@@ -10,7 +10,7 @@ use freespace_core::image::DepthMap;
 use serde::Serialize;
 
 use crate::eval::{overlay, png_bytes, read_rgb, write_file, EvalError};
-use crate::label::{LabelError, Labeller, LabellerConfig, StageTimings};
+use crate::label::{LabelError, Labeller, LabellerConfig, ProbabilitySource, StageTimings};
 use crate::policy::Resolved;
 
 /// Batch options.
@@ -25,6 +25,11 @@ pub struct BatchOptions {
     pub depth_dir: Option<PathBuf>,
     /// Optional folder for overlay pictures.
     pub overlays: Option<PathBuf>,
+    /// Optional folder for the free-space probability the labeller decided on
+    /// ([`crate::label::Labelled::probability`]): `<stem>.png`, 16-bit grayscale, value
+    /// `round(p · 65535)`, the photo's size ([`crate::probability`]). A photo whose mask exists
+    /// but whose probability PNG does not is labelled again.
+    pub probabilities: Option<PathBuf>,
     /// Relabel images whose mask exists.
     pub force: bool,
     /// Parallel workers (each loads its own models).
@@ -48,6 +53,8 @@ pub struct ImageLog {
     pub notes: Vec<String>,
     /// Free-space fraction of the mask.
     pub free_fraction: Option<f64>,
+    /// Where the written probability PNG came from (with `--probabilities`).
+    pub probability: Option<ProbabilitySource>,
 }
 
 /// The batch log written as `label-log.json`.
@@ -98,8 +105,18 @@ fn read_depth_mm(path: &Path) -> Result<DepthMap, String> {
 fn label_one(l: &mut Labeller, path: &Path, o: &BatchOptions) -> ImageLog {
     let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     let out = o.out.join(format!("{stem}.png"));
-    let mut log = ImageLog { image: path.to_path_buf(), status: "failed", error: None, timings: None, models: vec![], notes: vec![], free_fraction: None };
-    if out.exists() && !o.force {
+    let mut log = ImageLog {
+        image: path.to_path_buf(),
+        status: "failed",
+        error: None,
+        timings: None,
+        models: vec![],
+        notes: vec![],
+        free_fraction: None,
+        probability: None,
+    };
+    let prob_path = o.probabilities.as_ref().map(|d| d.join(format!("{stem}.png")));
+    if out.exists() && prob_path.as_ref().is_none_or(|p| p.exists()) && !o.force {
         log.status = "skipped";
         return log;
     }
@@ -110,6 +127,12 @@ fn label_one(l: &mut Labeller, path: &Path, o: &BatchOptions) -> ImageLog {
             None => None,
         };
         let r = l.label(&rgb, depth.as_ref()).map_err(|e: LabelError| e.to_string())?;
+        // The probability before the mask: the mask is what a resumed run checks first.
+        if let Some(p) = &prob_path {
+            let (prob, source) = r.probability();
+            crate::probability::write_probability_png(p, &prob, r.mask.width(), r.mask.height()).map_err(|e| e.to_string())?;
+            log.probability = Some(source);
+        }
         let img = image::GrayImage::from_raw(r.mask.width() as u32, r.mask.height() as u32, r.mask.to_u8())
             .ok_or("mask buffer size")?;
         // Write atomically so an interrupted run never leaves a half mask that resume trusts.
@@ -203,6 +226,7 @@ mod tests {
             out: out.clone(),
             depth_dir: Some(depth),
             overlays: None,
+            probabilities: None,
             force: false,
             jobs: 2,
         };

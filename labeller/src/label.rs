@@ -206,6 +206,40 @@ pub struct Labelled {
     pub ground: Option<GroundFit>,
     /// Intrinsics the pipeline used, at the working resolution.
     pub intrinsics: Intrinsics,
+    /// The pipeline's fused per-pixel score at the working resolution, where the mode has one
+    /// ([`freespace_core::pipeline::PipelineOutput::score`]); see [`Labelled::probability`].
+    pub score: Option<Vec<f32>>,
+}
+
+/// Where [`Labelled::probability`] comes from, per mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProbabilitySource {
+    /// The default mode with a semantic prior: the fused per-pixel score (semantic prior, with
+    /// its test-time flip, and the superpixels' geometric likelihood), which the mask
+    /// thresholds at `cues.threshold` (0.5) with hysteresis and then post-processes (holes
+    /// filled, specks removed), so the two differ at a few pixels.
+    Fused,
+    /// The other modes (no semantic prior, `paper`, `tsutsui`): whole superpixels are decided
+    /// by the clustering and the veto / accept rules, there is no per-pixel score, and the
+    /// probability is the mask itself (0 or 1).
+    Mask,
+}
+
+impl Labelled {
+    /// The per-pixel free-space probability the labeller decided on, row-major at the input
+    /// resolution (the score resized bilinearly, as the mask is), and where it comes from.
+    pub fn probability(&self) -> (Vec<f32>, ProbabilitySource) {
+        let (w0, h0) = (self.mask.width(), self.mask.height());
+        let (w, h) = self.work_size;
+        match &self.score {
+            Some(s) if s.len() == w * h => {
+                let p = crate::models::preprocess::resample(s, w, h, w as f64, h as f64, w0, h0);
+                (p, ProbabilitySource::Fused)
+            }
+            _ => (self.mask.as_slice().iter().map(|&m| if m { 1.0 } else { 0.0 }).collect(), ProbabilitySource::Mask),
+        }
+    }
 }
 
 /// Loaded models plus the pipeline configuration. Sessions need `&mut` to run, so a server
@@ -487,7 +521,17 @@ impl Labeller {
         let mask = freespace_core::postprocess::resize_mask_bilinear(&out.mask, w0, h0);
         t.upsample_ms = ms(t0);
         t.total_ms = ms(t_all);
-        Ok(Labelled { mask, depth, work_size: (w, h), timings: t, models, notes: out.notes, ground: out.ground, intrinsics })
+        Ok(Labelled {
+            mask,
+            depth,
+            work_size: (w, h),
+            timings: t,
+            models,
+            notes: out.notes,
+            ground: out.ground,
+            intrinsics,
+            score: out.score,
+        })
     }
 }
 
@@ -717,6 +761,30 @@ mod tests {
         let b = l.label_as(&geo, &s.rgb, None).unwrap();
         assert_eq!(b.models, ["depth_fx", "prior_fx"]);
         assert_eq!(b.mask, l.label(&s.rgb, None).unwrap().mask);
+    }
+
+    #[test]
+    fn probability_is_the_fused_score_with_a_prior_and_the_mask_without() {
+        if !crate::runtime::available_or_skip("probability_is_the_fused_score_with_a_prior_and_the_mask_without") {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        write_prior_fixture(&dir.path().join("prior_fx"));
+        let s = render(&SceneParams { width: 160, height: 120, seed: 6, ..Default::default() });
+        let cfg = LabellerConfig { depth: None, semantic_prior: Some("prior_fx".into()), features: None, ..Default::default() };
+        let out = Labeller::from_models_dir(dir.path(), cfg).unwrap().label(&s.rgb, Some(&s.depth)).unwrap();
+        let (p, source) = out.probability();
+        assert_eq!((source, p.len()), (ProbabilitySource::Fused, 160 * 120));
+        assert!(p.iter().all(|v| (0.0..=1.0).contains(v)));
+        assert!(p.iter().any(|&v| v > 0.05 && v < 0.95), "a fused score is not just 0 and 1");
+        // The mask is the score thresholded at 0.5 (with hysteresis and post-processing).
+        let agree = p.iter().zip(out.mask.as_slice()).filter(|(&v, &m)| (v > 0.5) == m).count();
+        assert!(agree as f64 > 0.95 * p.len() as f64, "{agree} of {}", p.len());
+        let cfg = LabellerConfig { depth: None, semantic_prior: None, features: None, ..Default::default() };
+        let out = Labeller::from_models_dir(dir.path(), cfg).unwrap().label(&s.rgb, Some(&s.depth)).unwrap();
+        let (p, source) = out.probability();
+        assert_eq!(source, ProbabilitySource::Mask);
+        assert!(p.iter().zip(out.mask.as_slice()).all(|(&v, &m)| v == if m { 1.0 } else { 0.0 }));
     }
 
     #[test]

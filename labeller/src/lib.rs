@@ -1,7 +1,9 @@
 //! freespace labeller library: ONNX Runtime loading ([`runtime`]), the model layer ([`models`]:
 //! depth, features, segmenter and semantic-prior models described by manifests), the labeller
 //! ([`label`]) and the one pipeline [`policy`] every front end uses, batch labelling
-//! ([`batch`]), evaluation against ground truth ([`eval`]) and hub downloads ([`hub`]).
+//! ([`batch`]), the
+//! 16-bit free-space probability PNGs both write ([`probability`]), evaluation against ground
+//! truth ([`eval`]) and hub downloads ([`hub`]).
 
 pub mod batch;
 pub mod eval;
@@ -9,4 +11,5 @@ pub mod hub;
 pub mod label;
 pub mod models;
 pub mod policy;
+pub mod probability;
 pub mod runtime;

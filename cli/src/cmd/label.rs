@@ -59,6 +59,14 @@ pub struct LabelArgs {
     /// Folder for overlay pictures.
     #[arg(long)]
     overlays: Option<PathBuf>,
+    /// Also write the free-space probability p the labeller decided each pixel on: 16-bit
+    /// grayscale PNG, value = round(p · 65535), the photo's size, `<stem>.png`. The default mode
+    /// with a semantic prior writes its fused per-pixel score (the mask is it thresholded at
+    /// 0.5 with hysteresis, then post-processed); the other modes decide whole superpixels and
+    /// write the mask itself (0 or 65535). A photo whose mask exists but not its probability is
+    /// labelled again. `freespace train --masks DIR --soft` trains on them.
+    #[arg(long, value_name = "DIR")]
+    probabilities: Option<PathBuf>,
     #[command(flatten)]
     models: ModelsDir,
     /// Parallel workers, each with its own model sessions.
@@ -123,6 +131,8 @@ pub struct LabelIo {
     pub depth_dir: Option<PathBuf>,
     /// Overlay folder.
     pub overlays: Option<PathBuf>,
+    /// Probability folder (16-bit PNGs, see [`freespace_labeller::probability`]).
+    pub probabilities: Option<PathBuf>,
     /// Models directory.
     pub models_dir: PathBuf,
     /// Parallel workers.
@@ -139,6 +149,7 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         out: a.out,
         depth_dir: a.depth_dir,
         overlays: a.overlays,
+        probabilities: a.probabilities,
         models_dir: a.models.dir(),
         jobs: a.jobs,
         force: a.force,
@@ -162,11 +173,15 @@ pub fn run_label(io: &LabelIo, req: &LabelRequest) -> Result<bool> {
     if let Some(o) = &io.overlays {
         std::fs::create_dir_all(o).with_context(|| format!("cannot create the overlay folder {}", o.display()))?;
     }
+    if let Some(o) = &io.probabilities {
+        std::fs::create_dir_all(o).with_context(|| format!("cannot create the probability folder {}", o.display()))?;
+    }
     let opts = BatchOptions {
         images,
         out: io.out.clone(),
         depth_dir: io.depth_dir.clone(),
         overlays: io.overlays.clone(),
+        probabilities: io.probabilities.clone(),
         force: io.force,
         jobs: io.jobs,
     };
@@ -189,7 +204,7 @@ pub fn run_label(io: &LabelIo, req: &LabelRequest) -> Result<bool> {
         eprintln!("failed: {}: {}", i.image.display(), i.error.as_deref().unwrap_or("?"));
     }
     println!(
-        "{} labelled ({mean_ms:.0} ms per image), {} skipped (mask existed), {} failed; log: {}",
+        "{} labelled ({mean_ms:.0} ms per image), {} skipped (outputs existed), {} failed; log: {}",
         labelled.len(),
         log.images.iter().filter(|i| i.status == "skipped").count(),
         log.failed(),

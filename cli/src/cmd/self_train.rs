@@ -102,6 +102,7 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
         out: pass1.clone(),
         depth_dir: None,
         overlays: None,
+        probabilities: None,
         models_dir: a.models.dir(),
         jobs: 1,
         force: false,
