@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{eval, label, models, onnx, positives, self_train, serve, train};
+use cmd::{eval, label, models, onnx, positives, predict, self_train, serve, train};
 
 #[derive(Parser)]
 #[command(
@@ -28,6 +28,9 @@ enum Command {
     /// Pick traversable training frames out of robot logs (ROS 1 .bag, ROS 2 .mcap) with the
     /// paper's rules; without topic flags, list the topics and suggest which to use.
     Positives(positives::PositivesArgs),
+    /// Run a trained segmenter over photos and robot logs' image topics: masks, probabilities,
+    /// overlays (resumable, parallel); `eval` scores its masks.
+    Predict(predict::PredictArgs),
     /// Train a segmenter (SegFormer-B0) on photos and free-space masks; export ONNX + manifest.
     Train(train::TrainArgs),
     /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
@@ -79,6 +82,12 @@ fn main() -> Result<()> {
         }
         Command::Eval(a) => eval::eval(a),
         Command::Positives(a) => positives::run(a),
+        Command::Predict(a) => {
+            if !predict::run(a)? {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),

@@ -6,6 +6,7 @@ pub mod label;
 pub mod models;
 pub mod onnx;
 pub mod positives;
+pub mod predict;
 pub mod self_train;
 pub mod serve;
 pub mod train;
