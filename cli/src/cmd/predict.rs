@@ -19,8 +19,9 @@ pub struct PredictArgs {
     #[arg(required = true)]
     images: Vec<PathBuf>,
     /// Segmenter model folder (manifest role = "segmenter", as `freespace train` writes), or the
-    /// name of one in --models. Default: the models directory's segmenter (the first folder by
-    /// name whose manifest has role = "segmenter", as `serve` picks).
+    /// name of one in --models. Default: the one `serve` picks in --models: the newest trained
+    /// segmenter, else the walkable-ground segmenter `models install` derives from the semantic
+    /// prior; with none, an error naming the fix.
     #[arg(long)]
     segmenter: Option<PathBuf>,
     /// Output folder for masks: `<stem>.png`, 0 = not free, 255 = free (the segmenter's arg-max),
