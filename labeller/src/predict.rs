@@ -468,14 +468,17 @@ fn run_one(m: &mut SegmenterModel, job: Job, o: &PredictOptions) -> ItemLog {
     log
 }
 
-/// Streams one log's image messages into `emit(source, name, kind, encoding, bytes)`.
+/// Receives each image message of a log: `(source, name, kind, encoding, bytes)`.
+type EmitFrame<'a> = dyn FnMut(String, String, MsgKind, Encoding, &[u8]) + 'a;
+
+/// Streams one log's image messages into `emit`.
 struct Frames<'a> {
     log: &'a LogInput,
     stem: String,
     ids: HashMap<u32, (MsgKind, Encoding)>,
     names: HashSet<String>,
     frames: u64,
-    emit: &'a mut dyn FnMut(String, String, MsgKind, Encoding, &[u8]),
+    emit: &'a mut EmitFrame<'a>,
 }
 
 impl Visitor for Frames<'_> {
