@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{annotate, eval, label, models, onnx, positives, self_train, serve, train};
+use cmd::{annotate, eval, label, models, onnx, positives, predict, self_train, serve, train};
 
 #[derive(Parser)]
 #[command(
@@ -32,6 +32,9 @@ enum Command {
     /// write one ROS 2 MCAP with the original topics plus /freespace/mask, /probability,
     /// /label_info (see ros2/README.md).
     Annotate(annotate::AnnotateArgs),
+    /// Run a trained segmenter over photos and robot logs' image topics: masks, probabilities,
+    /// overlays (resumable, parallel); `eval` scores its masks.
+    Predict(predict::PredictArgs),
     /// Train a segmenter (SegFormer-B0) on photos and free-space masks; export ONNX + manifest.
     Train(train::TrainArgs),
     /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
@@ -92,6 +95,12 @@ fn main() -> Result<()> {
                 std::process::exit(2);
             }
         },
+        Command::Predict(a) => {
+            if !predict::run(a)? {
+                std::process::exit(1);
+            }
+            Ok(())
+        }
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),
