@@ -504,8 +504,6 @@ fn run_frozen_head(
     Ok(())
 }
 
-/// Segments every photo in `images` with the model folder `model_dir` (through the server's
-/// `SegmenterModel`, i.e. exactly as `freespace serve` would) and writes 0/255 masks.
 /// `--arch deeplabv3-ade`: fine-tunes the ADE20K DeepLab from `base` and exports it by
 /// rewriting the base graph (`freespace_onnx::deeplab`).
 fn run_deeplab(
@@ -551,38 +549,33 @@ fn run_deeplab(
     Ok(())
 }
 
+/// Segments every photo in `images` with the model folder `model_dir` through
+/// `freespace_labeller::predict` (exactly as `freespace predict` and `serve` run it) and writes
+/// 0/255 masks (the segmenter's arg-max).
 pub fn predict_dir(model_dir: &Path, images: &Path, out: &Path, threads: usize) -> Result<()> {
-    use freespace_labeller::models::SegmenterModel;
-    use freespace_labeller::runtime::SessionConfig;
-    let mut m = SegmenterModel::open(model_dir, &SessionConfig::with_threads(threads))
-        .context("opening the exported model")?;
-    let files = freespace_labeller::batch::collect_images(&[images.to_path_buf()])
-        .context("listing photos")?;
+    use freespace_labeller::predict::{predict_batch, PredictOptions};
+    let opts = PredictOptions {
+        inputs: vec![images.to_path_buf()],
+        image_topic: None,
+        out: out.to_path_buf(),
+        probabilities: None,
+        overlays: None,
+        force: true,
+        jobs: 1,
+        threads,
+    };
     let t = std::time::Instant::now();
-    for f in &files {
-        let img = image::open(f)
-            .with_context(|| format!("decoding {}", f.display()))?
-            .to_rgb8();
-        let (w, h) = (img.width() as usize, img.height() as usize);
-        let rgb = freespace_core::image::RgbImage::from_raw(w, h, img.into_raw())?;
-        let s = m.predict(&rgb)?;
-        let px: Vec<u8> = s
-            .probability
-            .iter()
-            .map(|&p| if p > 0.5 { 255 } else { 0 })
-            .collect();
-        let stem = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mask");
-        image::GrayImage::from_raw(w as u32, h as u32, px)
-            .context("mask buffer")?
-            .save(out.join(format!("{stem}.png")))
-            .with_context(|| format!("writing the mask for {stem}"))?;
-    }
+    let log = predict_batch(model_dir, &opts, &|_, _| {}).context("predicting with the exported model")?;
+    let n = log.images.len();
     println!(
-        "{} masks in {} ({:.1} ms per image incl. decoding)",
-        files.len(),
+        "{n} masks in {} ({:.1} ms per image incl. decoding), {} failed",
         out.display(),
-        t.elapsed().as_secs_f64() * 1e3 / files.len().max(1) as f64
+        t.elapsed().as_secs_f64() * 1e3 / n.max(1) as f64,
+        log.failed()
     );
+    if log.failed() > 0 {
+        bail!("{} of {n} photos could not be segmented (see {}/predict-log.json)", log.failed(), out.display());
+    }
     Ok(())
 }
 
