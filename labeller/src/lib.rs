@@ -9,6 +9,7 @@ pub mod batch;
 pub mod eval;
 pub mod hub;
 pub mod label;
+pub mod metrics;
 pub mod models;
 pub mod policy;
 pub mod predict;

@@ -7,13 +7,12 @@ use std::fmt::Write as _;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 
+use freespace_labeller::metrics::Histogram;
 use serde::Serialize;
 
 /// Latencies kept for the percentiles (the most recent ones).
 const LATENCY_WINDOW: usize = 1000;
 
-/// Histogram buckets, seconds: the HTTP server's (`freespace serve`'s `/metrics`).
-const BUCKETS: [f64; 14] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
 
 /// Stage names, in pipeline order: `decode` (message to pixels, at receipt), `wait` (in the
 /// slot until a worker takes it), `label` (the labeller or segmenter, whole), its parts
@@ -22,25 +21,6 @@ const BUCKETS: [f64; 14] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 
 /// mask published).
 pub const STAGES: [&str; 12] =
     ["decode", "wait", "label", "resize", "depth", "semantic", "features", "pipeline", "upsample", "grid", "publish", "total"];
-
-#[derive(Debug, Clone, Default)]
-struct Histogram {
-    counts: [u64; BUCKETS.len()],
-    count: u64,
-    sum: f64,
-}
-
-impl Histogram {
-    fn observe(&mut self, secs: f64) {
-        for (i, b) in BUCKETS.iter().enumerate() {
-            if secs <= *b {
-                self.counts[i] += 1;
-            }
-        }
-        self.count += 1;
-        self.sum += secs;
-    }
-}
 
 #[derive(Debug, Default)]
 struct Stage {
@@ -235,13 +215,7 @@ impl Stats {
         let _ = writeln!(s, "# HELP freespace_stage_duration_seconds Time per stage of a frame (total: receipt to mask published).");
         let _ = writeln!(s, "# TYPE freespace_stage_duration_seconds histogram");
         for (name, st) in lock(&self.stages).iter() {
-            let h = &st.histogram;
-            for (b, c) in BUCKETS.iter().zip(h.counts) {
-                let _ = writeln!(s, "freespace_stage_duration_seconds_bucket{{stage=\"{name}\",le=\"{b}\"}} {c}");
-            }
-            let _ = writeln!(s, "freespace_stage_duration_seconds_bucket{{stage=\"{name}\",le=\"+Inf\"}} {}", h.count);
-            let _ = writeln!(s, "freespace_stage_duration_seconds_sum{{stage=\"{name}\"}} {}", h.sum);
-            let _ = writeln!(s, "freespace_stage_duration_seconds_count{{stage=\"{name}\"}} {}", h.count);
+            st.histogram.write_series(&mut s, "freespace_stage_duration_seconds", "stage", name);
         }
         s
     }

@@ -7,28 +7,7 @@ use std::fmt::Write;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::sync::Mutex;
 
-const BUCKETS: [f64; 14] = [
-    0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0,
-];
-
-#[derive(Debug, Clone, Default)]
-struct Histogram {
-    counts: [u64; BUCKETS.len()],
-    count: u64,
-    sum: f64,
-}
-
-impl Histogram {
-    fn observe(&mut self, secs: f64) {
-        for (i, b) in BUCKETS.iter().enumerate() {
-            if secs <= *b {
-                self.counts[i] += 1;
-            }
-        }
-        self.count += 1;
-        self.sum += secs;
-    }
-}
+use freespace_labeller::metrics::Histogram;
 
 /// Server metrics.
 #[derive(Debug, Default)]
@@ -166,11 +145,6 @@ impl Metrics {
 fn hist(s: &mut String, name: &str, help: &str, label: &str, h: &BTreeMap<String, Histogram>) {
     let _ = writeln!(s, "# HELP {name} {help}\n# TYPE {name} histogram");
     for (key, hh) in h {
-        for (b, c) in BUCKETS.iter().zip(hh.counts.iter()) {
-            let _ = writeln!(s, "{name}_bucket{{{label}=\"{key}\",le=\"{b}\"}} {c}");
-        }
-        let _ = writeln!(s, "{name}_bucket{{{label}=\"{key}\",le=\"+Inf\"}} {}", hh.count);
-        let _ = writeln!(s, "{name}_sum{{{label}=\"{key}\"}} {}", hh.sum);
-        let _ = writeln!(s, "{name}_count{{{label}=\"{key}\"}} {}", hh.count);
+        hh.write_series(s, name, label, key);
     }
 }
