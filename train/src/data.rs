@@ -223,17 +223,14 @@ pub fn load(
         .collect()
 }
 
+/// Decodes a photo (as RGB) and its target PNG.
+fn open_pair(ip: &Path, mp: &Path) -> Result<(image::RgbImage, image::DynamicImage), TrainError> {
+    let open = |p: &Path| image::open(p).map_err(|e| TrainError::Image { path: p.to_path_buf(), message: e.to_string() });
+    Ok((open(ip)?.to_rgb8(), open(mp)?))
+}
+
 fn load_soft(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
-    let img = image::open(ip)
-        .map_err(|e| TrainError::Image {
-            path: ip.to_path_buf(),
-            message: e.to_string(),
-        })?
-        .to_rgb8();
-    let m = image::open(mp).map_err(|e| TrainError::Image {
-        path: mp.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let (img, m) = open_pair(ip, mp)?;
     let image::DynamicImage::ImageLuma16(m) = m else {
         return Err(TrainError::Data(format!(
             "{} is {:?}, not a 16-bit greyscale probability PNG (value / 65535); write them with `freespace label --probabilities DIR`, or train on 0/255 masks with --masks",
@@ -266,16 +263,7 @@ fn load_soft(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
 }
 
 fn load_one(stem: &str, ip: &Path, mp: &Path) -> Result<Sample, TrainError> {
-    let img = image::open(ip)
-        .map_err(|e| TrainError::Image {
-            path: ip.to_path_buf(),
-            message: e.to_string(),
-        })?
-        .to_rgb8();
-    let m = image::open(mp).map_err(|e| TrainError::Image {
-        path: mp.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let (img, m) = open_pair(ip, mp)?;
     if (m.width(), m.height()) != (img.width(), img.height()) {
         return Err(TrainError::Data(format!(
             "mask {} is {}x{} but its photo {} is {}x{}",
