@@ -810,19 +810,7 @@ impl DeeplabTask<'_> {
         aug: crate::data::Augment,
         rng: &mut Rng,
     ) -> Result<(Tensor, Vec<u8>), TrainError> {
-        let mut x = Vec::with_capacity(items.len() * 3 * self.size * self.size);
-        let mut m = Vec::with_capacity(items.len() * self.size * self.size);
-        for s in items {
-            let (mut img, t) =
-                crate::data::view(s, self.size, aug, crate::data::Fit::Letterbox, rng);
-            symmetric(&mut img);
-            x.extend(img);
-            m.extend(t);
-        }
-        Ok((
-            Tensor::from_vec(x, (items.len(), 3, self.size, self.size), &Device::Cpu)?,
-            m,
-        ))
+        crate::trainer::view_batch(items, self.size, aug, crate::data::Fit::Letterbox, rng, &symmetric)
     }
 }
 

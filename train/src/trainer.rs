@@ -393,20 +393,30 @@ impl SegformerTask<'_> {
         aug: crate::data::Augment,
         rng: &mut Rng,
     ) -> Result<(Tensor, Vec<u8>), TrainError> {
-        let n = self.size * self.size;
-        let mut x = Vec::with_capacity(items.len() * 3 * n);
-        let mut m = Vec::with_capacity(items.len() * n);
-        for s in items {
-            let (mut img, mask) = crate::data::view(s, self.size, aug, self.fit, rng);
-            imagenet_normalise(&mut img, n);
-            x.extend(img);
-            m.extend(mask);
-        }
-        Ok((
-            Tensor::from_vec(x, (items.len(), 3, self.size, self.size), &Device::Cpu)?,
-            m,
-        ))
+        view_batch(items, self.size, aug, self.fit, rng, &|img| imagenet_normalise(img, self.size * self.size))
     }
+}
+
+/// A batch of training views: input `[B,3,S,S]` (each view's CHW `[0,1]` RGB passed through
+/// `normalise`, the model's input convention) and the views' target bytes, concatenated.
+pub fn view_batch(
+    items: &[&crate::data::Sample],
+    size: usize,
+    aug: crate::data::Augment,
+    fit: Fit,
+    rng: &mut Rng,
+    normalise: &dyn Fn(&mut [f32]),
+) -> Result<(Tensor, Vec<u8>), TrainError> {
+    let n = size * size;
+    let mut x = Vec::with_capacity(items.len() * 3 * n);
+    let mut m = Vec::with_capacity(items.len() * n);
+    for s in items {
+        let (mut img, target) = crate::data::view(s, size, aug, fit, rng);
+        normalise(&mut img);
+        x.extend(img);
+        m.extend(target);
+    }
+    Ok((Tensor::from_vec(x, (items.len(), 3, size, size), &Device::Cpu)?, m))
 }
 
 impl Task for SegformerTask<'_> {
