@@ -32,19 +32,9 @@ fn s(p: &Path) -> String {
     p.display().to_string()
 }
 
-/// A segmenter folder: one strided conv, class 1 (free) wins where the mean brightness of a
-/// 4×4 cell is above 0.25 (logits −8m and 8m − 4).
+/// The fixture segmenter folder of [`freespace_onnx::fixtures::write_segmenter_folder`].
 fn write_segmenter(dir: &Path) {
-    std::fs::create_dir_all(dir).unwrap();
-    freespace_onnx::fixtures::segmenter("image", "logits", 4, &[-8.0, 8.0], &[0.0, -4.0], false)
-        .save(&dir.join("model.onnx"))
-        .unwrap();
-    std::fs::write(
-        dir.join("manifest.toml"),
-        "role = \"segmenter\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n\
-         size = { policy = \"multiple_of\", multiple = 4, long_side = 64 }\n[segmenter]\noutput = \"logits\"\nfree_class = 1\n",
-    )
-    .unwrap();
+    freespace_onnx::fixtures::write_segmenter_folder(dir).unwrap();
 }
 
 /// Procedural scenes as PNG photos (and one JPEG), with their exact free-space masks.

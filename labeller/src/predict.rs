@@ -668,25 +668,9 @@ mod tests {
     use super::*;
     use freespace_core::scene::{render, SceneParams};
 
-    /// A segmenter folder: class 1 (free) wins where a 4×4 cell's mean brightness is above 0.25.
+    /// The fixture segmenter folder of [`freespace_onnx::fixtures::write_segmenter_folder`].
     fn write_segmenter(dir: &Path) {
-        std::fs::create_dir_all(dir).unwrap();
-        freespace_onnx::fixtures::segmenter(
-            "image",
-            "logits",
-            4,
-            &[-8.0, 8.0],
-            &[0.0, -4.0],
-            false,
-        )
-        .save(&dir.join("model.onnx"))
-        .unwrap();
-        std::fs::write(
-            dir.join("manifest.toml"),
-            "role = \"segmenter\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n\
-             size = { policy = \"multiple_of\", multiple = 4, long_side = 64 }\n[segmenter]\noutput = \"logits\"\nfree_class = 1\n",
-        )
-        .unwrap();
+        freespace_onnx::fixtures::write_segmenter_folder(dir).unwrap();
     }
 
     fn opts(inputs: Vec<PathBuf>, out: &Path) -> PredictOptions {

@@ -230,3 +230,20 @@ pub fn typed(
     b.output(output, out_type, out_dims);
     b.build()
 }
+
+/// Writes a segmenter model folder (`model.onnx` + `manifest.toml`) for tests of the
+/// segmenter front ends: [`segmenter`] with stride 4, class 1 (free) winning where a 4×4 cell's
+/// mean brightness is above 0.25 (logits −8m and 8m − 4), input `image` in unit range, sides
+/// multiples of 4 with the long side at 64.
+pub fn write_segmenter_folder(dir: &std::path::Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    segmenter("image", "logits", 4, &[-8.0, 8.0], &[0.0, -4.0], false)
+        .save(&dir.join("model.onnx"))
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    std::fs::write(
+        dir.join("manifest.toml"),
+        "role = \"segmenter\"\nfile = \"model.onnx\"\n[input]\nname = \"image\"\nrange = \"unit\"\n\
+         size = { policy = \"multiple_of\", multiple = 4, long_side = 64 }\n[segmenter]\noutput = \"logits\"\nfree_class = 1\n",
+    )
+}
+
