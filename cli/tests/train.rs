@@ -447,3 +447,70 @@ fn deeplab_fine_tunes_resumes_exports_and_predicts() {
         assert_eq!((p.width(), p.height()), (160, 120));
     }
 }
+
+/// `--export-size`: a head trained on letterboxed 64² squares is exported with a 96×64 input
+/// (a multiple_of-32 backbone) and serves 160×120 photos; sizes the backbone cannot take, a
+/// malformed value, `--output-stride 16` on a non-DeepLab backbone and either flag on another
+/// architecture are refused before any photo is read.
+#[test]
+fn frozen_head_exports_at_another_input_shape_and_refuses_what_cannot_be_exported() {
+    let name = "frozen_head_exports_at_another_input_shape_and_refuses_what_cannot_be_exported";
+    if !freespace_labeller::runtime::available_or_skip(name) {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    features_folder(
+        &models.join("cnn"),
+        SizePolicy::MultipleOf {
+            multiple: 32,
+            long_side: 640,
+        },
+    );
+    scenes(t.path(), 4);
+    let out = t.path().join("seg/model.onnx");
+    let run = |extra: &[&str], images: &Path| {
+        let mut args = vec![
+            "train", "--arch", "frozen-head", "--features", "cnn", "--models",
+        ];
+        let (m, i, k, o) = (s(&models), s(images), s(&t.path().join("masks")), s(&out));
+        args.extend([m.as_str(), "--images", i.as_str(), "--masks", k.as_str(), "--out", o.as_str()]);
+        args.extend(["--size", "64", "--epochs", "1", "--batch", "2", "--views", "1"]);
+        args.extend(["--head-dim", "8", "--threads", "1"]);
+        args.extend(extra);
+        freespace(&args)
+    };
+    let nope = t.path().join("nope");
+    for (extra, want) in [
+        (&["--export-size", "100x64"][..], "multiples of 32"),
+        (&["--export-size", "96x"][..], "WIDTHxHEIGHT"),
+        (&["--output-stride", "16"][..], "DeepLab features graph only"),
+        (&["--output-stride", "4"][..], "expected 8 or 16"),
+    ] {
+        let o = run(extra, &nope);
+        assert!(!o.status.success(), "{extra:?}");
+        let e = text(&o);
+        assert!(e.contains(want), "{extra:?}: {e}");
+    }
+    let o = freespace(&[
+        "train", "--images", &s(&nope), "--masks", &s(&nope), "--out", &s(&out),
+        "--export-size", "96x64",
+    ]);
+    assert!(text(&o).contains("apply to --arch frozen-head"), "{}", text(&o));
+    let o = run(&["--export-size", "96x64"], &t.path().join("images"));
+    assert!(o.status.success(), "{}", text(&o));
+    let dir = out.parent().expect("dir");
+    let m = Manifest::load(dir).expect("manifest");
+    assert_eq!(m.input.size, SizePolicy::Fixed { width: 96, height: 64 });
+    let sc = freespace_labeller::runtime::SessionConfig::with_threads(1);
+    let mut seg = freespace_labeller::models::SegmenterModel::open(dir, &sc).expect("open");
+    let photo = render(&SceneParams {
+        seed: 7,
+        width: 160,
+        height: 120,
+        ..SceneParams::default()
+    })
+    .rgb;
+    let p = seg.predict(&photo).expect("predict");
+    assert_eq!((p.width, p.height), (160, 120));
+}

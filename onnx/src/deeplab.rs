@@ -297,7 +297,6 @@ pub fn export(
     // 3. The head: grouped log-sum-exp of the classifier's logits at stride 4.
     let cls_old = conv_out["classifier"].clone();
     let cls = "head/ade_logits".to_string();
-    let s = size as i64;
     let q = deeplab::logit_size(size) as i64;
     let free: Vec<i64> = cfg.free_classes.iter().map(|&c| c as i64).collect();
     let other: Vec<i64> = (0..deeplab::NUM_CLASSES as i64)
@@ -374,10 +373,100 @@ pub fn export(
     }
     m.prune();
     // 4. Size-dependent constants.
-    let f = ((size - 1) / 8 + 1) as i64;
+    set_size(&mut m, size, size, OutputStride::Eight)?;
+    Ok(m)
+}
+
+/// The DeepLab backbone's output stride.
+///
+/// The published graph runs at 8: blocks 7–16 dilated (rates 2 and 4) at 1/8 of the input.
+/// At 16, block 6 strides again and the rates halve (1 and 2), so blocks 7–16, where most of
+/// the work is, run on a quarter of the cells; the decoder still works at stride 4. DeepLabV3
+/// models are commonly trained at 16 and evaluated at 8, so 16 keeps their features.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OutputStride {
+    /// As published (default).
+    #[default]
+    Eight,
+    /// About 1.8× faster at the same input size (measured at 257²).
+    Sixteen,
+}
+
+impl OutputStride {
+    /// The stride in pixels.
+    pub fn pixels(self) -> usize {
+        match self {
+            Self::Eight => 8,
+            Self::Sixteen => 16,
+        }
+    }
+
+    /// Checks an input side: `8k + 1` at stride 8, `16k + 1` at stride 16 (so every
+    /// align-corners resize lands on the cells), at least 33.
+    pub fn check_side(self, side: usize) -> Result<(), DeeplabExportError> {
+        let p = self.pixels();
+        if side < 33 || !(side - 1).is_multiple_of(p) {
+            return Err(DeeplabExportError::Size(format!(
+                "at output stride {p} a side must be {p}k + 1 and at least 33 (e.g. {}); got {side}",
+                if p == 8 { "225, 257, 321, 513" } else { "225, 257, 289, 321" }
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Rewrites the backbone convolutions (`nodes`, as [`read_graph`] matched them) for `os`.
+fn set_output_stride(m: &mut OnnxModel, nodes: &[(String, usize)], os: OutputStride) {
+    if os == OutputStride::Eight {
+        return;
+    }
+    let g = m.graph_mut();
+    for (name, i) in nodes {
+        let Some(block) = name
+            .strip_prefix("backbone.block")
+            .and_then(|r| r.strip_suffix(".dw"))
+            .and_then(|b| b.parse::<usize>().ok())
+        else {
+            continue;
+        };
+        let (stride, dilation) = match block {
+            6 => (2, 1),
+            7..=13 => (1, 1),
+            14..=16 => (1, 2),
+            _ => continue,
+        };
+        let n = &mut g.node[*i];
+        n.attribute
+            .retain(|a| !matches!(a.name.as_str(), "strides" | "dilations" | "pads" | "auto_pad"));
+        n.attribute.push(attribute("strides", Attr::Ints(vec![stride, stride])));
+        n.attribute.push(attribute("dilations", Attr::Ints(vec![dilation, dilation])));
+        n.attribute.push(attribute("pads", Attr::Ints(vec![dilation; 4])));
+    }
+}
+
+/// Sets the size-dependent constants of a DeepLab graph for a `width`×`height` input at
+/// output stride `os`: the input dims, the image-pooling `AveragePool` kernel and the
+/// `Resize` sizes (sides checked by [`OutputStride::check_side`]).
+fn set_size(
+    m: &mut OnnxModel,
+    width: usize,
+    height: usize,
+    os: OutputStride,
+) -> Result<(), DeeplabExportError> {
+    let (qh, qw) = (
+        deeplab::logit_size(height) as i64,
+        deeplab::logit_size(width) as i64,
+    );
+    let p = os.pixels();
+    let (fh, fw) = (((height - 1) / p + 1) as i64, ((width - 1) / p + 1) as i64);
     m.set_input_dims(
         "image",
-        &[Dim::Fixed(1), Dim::Fixed(3), Dim::Fixed(s), Dim::Fixed(s)],
+        &[
+            Dim::Fixed(1),
+            Dim::Fixed(3),
+            Dim::Fixed(height as i64),
+            Dim::Fixed(width as i64),
+        ],
     )?;
     m.clear_value_info();
     let mut new_inits = Vec::new();
@@ -388,7 +477,7 @@ pub fn export(
             "AveragePool" => {
                 let k = attr_ints(n, "kernel_shape").unwrap_or_default();
                 if k.len() == 2 && k[0] == k[1] && k[0] > 1 {
-                    edits.push((i, Some(vec![f, f]), None));
+                    edits.push((i, Some(vec![fh, fw]), None));
                 }
             }
             "Resize" => {
@@ -406,14 +495,14 @@ pub fn export(
                     .and_then(tensor_f32s);
                 if let Some(sz) = sizes.filter(|v| v.len() == 4) {
                     // The decoder's 65 → 129 upsampling.
-                    let name = format!("size{size}/{}", n.name);
-                    new_inits.push(i64_tensor(&name, &[4], &[sz[0], sz[1], q, q]));
+                    let name = format!("size{width}x{height}/{}", n.name);
+                    new_inits.push(i64_tensor(&name, &[4], &[sz[0], sz[1], qh, qw]));
                     edits.push((i, None, Some((3, name))));
                 } else if scales.is_some_and(|v| v.len() == 4 && (v[2] != 1.0 || v[3] != 1.0)) {
                     // Image pooling's 1 → feature-size broadcast (the identity resize of the
                     // low-level branch has scales of one and stays).
-                    let name = format!("size{size}/{}", n.name);
-                    new_inits.push(f32_tensor(&name, &[4], &[1.0, 1.0, f as f32, f as f32]));
+                    let name = format!("size{width}x{height}/{}", n.name);
+                    new_inits.push(f32_tensor(&name, &[4], &[1.0, 1.0, fh as f32, fw as f32]));
                     edits.push((i, None, Some((2, name))));
                 }
             }
@@ -433,6 +522,62 @@ pub fn export(
         }
     }
     m.prune();
+    Ok(())
+}
+
+/// The ADE20K DeepLab graph `original` (weights unchanged) rewritten as a features model for
+/// a `width`×`height` input (each side `8k + 1`): its one output `features` is the decoder's
+/// feature map after ReLU, before the classifier (`[1, 256, (h − 1)/4 + 1, (w − 1)/4 + 1]`), as
+/// `deeplabv3_ade20k_features` is at 513². A frozen-head student at a smaller size runs DeepLab
+/// on fewer pixels (4× fewer at 257²), and a 4:3 input does not compute letterbox padding.
+pub fn export_features(
+    original: &Path,
+    (width, height): (usize, usize),
+    os: OutputStride,
+) -> Result<OnnxModel, DeeplabExportError> {
+    for side in [width, height] {
+        os.check_side(side)?;
+    }
+    let dg = read_graph(original)?;
+    let mut m = dg.model;
+    let cls = dg
+        .nodes
+        .iter()
+        .find(|(n, _)| n == "classifier")
+        .map(|&(_, i)| i)
+        .ok_or_else(|| DeeplabExportError::Weights("no classifier convolution".into()))?;
+    let feat = m.graph().node[cls].input[0].clone();
+    let cin = deeplab::convs()
+        .iter()
+        .find(|c| c.name == "classifier")
+        .map(|c| c.cin * c.groups)
+        .unwrap_or(256) as i64;
+    {
+        let g = m.graph_mut();
+        g.output.clear();
+        if feat != "features" {
+            g.node.push(NodeProto {
+                op_type: "Identity".into(),
+                name: "features/identity".into(),
+                input: vec![feat],
+                output: vec!["features".into()],
+                ..Default::default()
+            });
+        }
+        g.output.push(value_info(
+            "features",
+            data_type::FLOAT,
+            &[
+                Dim::Fixed(1),
+                Dim::Fixed(cin),
+                Dim::Param("h".into()),
+                Dim::Param("w".into()),
+            ],
+        ));
+    }
+    set_output_stride(&mut m, &dg.nodes, os);
+    m.prune();
+    set_size(&mut m, width, height, os)?;
     Ok(m)
 }
 

@@ -8,7 +8,7 @@ use freespace_labeller::runtime::{available_or_skip, session_from_bytes, Session
 use freespace_train::candle_core::{Device, Tensor};
 use freespace_train::deeplab::{self, DeeplabConfig};
 
-use super::deeplab::{export, manifest, read_graph};
+use super::deeplab::{export, export_features, manifest, read_graph, OutputStride};
 use crate::{data_type, Dim, OnnxModel};
 
 fn shared_deeplab(test: &str) -> Option<PathBuf> {
@@ -261,6 +261,92 @@ fn shared_deeplab_export_matches_candle_forward() {
         freespace_labeller::models::Manifest::parse(&man.to_toml(), Path::new("manifest.toml"))
             .unwrap();
     assert_eq!(back.role, freespace_labeller::models::Role::Segmenter);
+}
+
+/// The features export: at 513² it reproduces the original graph's `features` output; at
+/// 257² (what a fast frozen-head student runs) it equals the candle network's features on the
+/// same input, `[1, 256, 65, 65]`.
+#[test]
+fn shared_deeplab_features_export_at_other_sizes_matches_the_network() {
+    let name = "shared_deeplab_features_export_at_other_sizes_matches_the_network";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let x = scene_input(7, 513);
+    let orig = OnnxModel::load(&src).unwrap();
+    let want = run_ort(&orig, &x, 513, &["features"]);
+    let got = run_ort(&export_features(&src, (513, 513), OutputStride::Eight).unwrap(), &x, 513, &["features"]);
+    assert_eq!(got[0].0, want[0].0);
+    let d513 = max_abs(&got[0].1, &want[0].1);
+    let c = cfg();
+    let dg = read_graph(&src).unwrap();
+    let p = c.load(&dg.tensors).unwrap();
+    let size = 257;
+    let x = scene_input(7, size);
+    let xt = Tensor::from_vec(x.clone(), (1, 3, size, size), &Device::Cpu).unwrap();
+    let o = deeplab::forward_parts(&c, &p, &xt).unwrap();
+    let r = run_ort(&export_features(&src, (size, size), OutputStride::Eight).unwrap(), &x, size, &["features"]);
+    assert_eq!(r[0].0, vec![1, 256, 65, 65]);
+    let d257 = max_abs(&r[0].1, &o.features.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    eprintln!("features export vs original graph at 513²: {d513:.2e}; vs candle at 257²: {d257:.2e}");
+    assert!(d513 <= 1e-4 && d257 <= 1e-3, "{d513} {d257}");
+    assert!(export_features(&src, (256, 256), OutputStride::Eight).unwrap_err().to_string().contains("8k + 1"));
+}
+
+/// Output stride 16: the rewritten graph runs at 257² with features `[1, 256, 65, 65]` (the
+/// decoder still at stride 4), and its features stay those of the published stride-8 graph
+/// (per-cell cosine similarity ≥ 0.95 on average on a rendered scene, measured 0.988: the same network with its
+/// dilation undone, not another one); sides that are not 16k + 1 are refused.
+#[test]
+fn shared_deeplab_features_at_output_stride_16_keep_the_features() {
+    let name = "shared_deeplab_features_at_output_stride_16_keep_the_features";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let size = 257;
+    let x = scene_input(9, size);
+    let a = run_ort(&export_features(&src, (size, size), OutputStride::Eight).unwrap(), &x, size, &["features"]);
+    let b = run_ort(&export_features(&src, (size, size), OutputStride::Sixteen).unwrap(), &x, size, &["features"]);
+    assert_eq!(b[0].0, vec![1, 256, 65, 65]);
+    let n = 65 * 65;
+    let (fa, fb) = (&a[0].1, &b[0].1);
+    let mut mean_cos = 0f64;
+    for i in 0..n {
+        let (mut ab, mut aa, mut bb) = (0f64, 0f64, 0f64);
+        for c in 0..256 {
+            let (u, v) = (fa[c * n + i] as f64, fb[c * n + i] as f64);
+            ab += u * v;
+            aa += u * u;
+            bb += v * v;
+        }
+        mean_cos += ab / (aa.sqrt() * bb.sqrt()).max(1e-12);
+    }
+    mean_cos /= n as f64;
+    eprintln!("features at output stride 16 vs 8, 257²: mean per-cell cosine {mean_cos:.3}");
+    assert!(mean_cos >= 0.95, "{mean_cos}");
+    let e = export_features(&src, (249, 249), OutputStride::Sixteen).unwrap_err().to_string();
+    assert!(e.contains("16k + 1"), "{e}");
+}
+
+/// A frozen-head run on the fixed-513² DeepLab features folder at another size: an `8k + 1`
+/// size passes the check (the graph is rewritten at open), any other size is refused before
+/// any work with the sizes that work.
+#[test]
+fn shared_deeplab_features_folder_serves_8k_plus_1_sizes() {
+    let name = "shared_deeplab_features_folder_serves_8k_plus_1_sizes";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    presets::deeplab_features(&src.display().to_string())
+        .save(tmp.path())
+        .unwrap();
+    assert!(crate::frozen_head::check(tmp.path(), 513).is_ok());
+    assert!(crate::frozen_head::check(tmp.path(), 257).is_ok());
+    let e = crate::frozen_head::check(tmp.path(), 256).unwrap_err().to_string();
+    assert!(e.contains("8k + 1") && e.contains("--size 225, 257"), "{e}");
+    let bb = crate::frozen_head::FeatureBackbone::open(tmp.path(), 257, 1).unwrap();
+    assert_eq!(bb.resized_from(), Some(513));
 }
 
 /// Without the shared model: another graph is refused with a message naming the missing

@@ -79,15 +79,35 @@ pub fn export_frozen_head(
     host: &[(String, Vec<usize>, Vec<f32>)],
     size: usize,
 ) -> Result<OnnxModel> {
-    let bb_err = |source| ExportError::Backbone {
+    let m = OnnxModel::load(backbone).map_err(|source| ExportError::Backbone {
         path: backbone.display().to_string(),
         source,
+    })?;
+    export_frozen_head_on(m, &backbone.display().to_string(), manifest, host, (size, size))
+}
+
+/// [`export_frozen_head`] on a backbone graph already in memory (e.g. one rewritten to another
+/// size) with a `(width, height)` input, which need not be the square the head was trained
+/// on: the head is convolutional; `label` names the graph in errors.
+pub fn export_frozen_head_on(
+    mut m: OnnxModel,
+    label: &str,
+    manifest: &Manifest,
+    host: &[(String, Vec<usize>, Vec<f32>)],
+    (width, height): (usize, usize),
+) -> Result<OnnxModel> {
+    let bb_err = |source| ExportError::Backbone {
+        path: label.to_string(),
+        source,
     };
-    let mut m = OnnxModel::load(backbone).map_err(bb_err)?;
-    let s = size as i64;
     m.set_input_dims(
         &manifest.input.name,
-        &[Dim::Fixed(1), Dim::Fixed(3), Dim::Fixed(s), Dim::Fixed(s)],
+        &[
+            Dim::Fixed(1),
+            Dim::Fixed(3),
+            Dim::Fixed(height as i64),
+            Dim::Fixed(width as i64),
+        ],
     )
     .map_err(bb_err)?;
     m.clear_value_info();
@@ -99,8 +119,8 @@ pub fn export_frozen_head(
         &freespace_labeller::runtime::SessionConfig::with_threads(1),
     )?;
     let zeros = ort::value::Tensor::from_array((
-        [1usize, 3, size, size],
-        vec![0f32; 3 * size * size].into_boxed_slice(),
+        [1usize, 3, height, width],
+        vec![0f32; 3 * width * height].into_boxed_slice(),
     ))?;
     let mut sess = sess;
     let res = sess.run(ort::inputs![manifest.input.name.as_str() => zeros])?;

@@ -16,7 +16,9 @@ use freespace_train::head::{self, CachedView, FrozenHeadTask};
 use freespace_train::params::Params;
 use freespace_train::rng::Rng;
 
-use crate::export::{export_frozen_head, frozen_head_manifest, manifest_fit, ExportError};
+use crate::deeplab::{self, OutputStride};
+use crate::export::{export_frozen_head_on, frozen_head_manifest, manifest_fit, ExportError};
+use crate::OnnxModel;
 
 /// Why the frozen-head pipeline failed, in the user's terms.
 #[derive(Debug, thiserror::Error)]
@@ -36,6 +38,20 @@ pub enum FrozenHeadError {
         dir: PathBuf,
         /// What it is instead.
         message: String,
+    },
+    /// The features model cannot be exported with the requested input.
+    #[error("features model {dir} cannot be exported at --export-size {width}x{height}: {reason}; {fix}")]
+    ExportSize {
+        /// The features folder.
+        dir: PathBuf,
+        /// Requested width.
+        width: usize,
+        /// Requested height.
+        height: usize,
+        /// Why not.
+        reason: String,
+        /// What to do.
+        fix: String,
     },
     /// The features model cannot take a `size`² input.
     #[error("features model {dir} cannot serve --size {size}: {reason}; {fix}")]
@@ -107,6 +123,13 @@ pub struct FrozenHeadConfig {
     /// Stretch or letterbox the views (default letterbox: the photo's aspect ratio is kept, as
     /// the exported manifest then feeds it).
     pub fit: Fit,
+    /// The exported model's fixed `(width, height)` input (default `None`: the training
+    /// square). The head is convolutional, so a head trained on letterboxed squares runs on a
+    /// camera-shaped input, e.g. 225×169 for 4:3 frames, without computing the padding.
+    pub export_size: Option<(usize, usize)>,
+    /// The DeepLab features graph's output stride (default 8, as published; 16 is about 1.8×
+    /// faster). Other backbones take only the default.
+    pub output_stride: OutputStride,
 }
 
 impl FrozenHeadConfig {
@@ -120,6 +143,8 @@ impl FrozenHeadConfig {
             seed: 0,
             threads: 0,
             fit: Fit::Letterbox,
+            export_size: None,
+            output_stride: OutputStride::Eight,
         }
     }
 }
@@ -130,6 +155,12 @@ pub struct FeatureBackbone {
     manifest: Manifest,
     onnx: PathBuf,
     dir: PathBuf,
+    /// The graph the session runs: the file's, or the DeepLab graph rewritten to the size.
+    graph: OnnxModel,
+    /// The model's own fixed side when it was rewritten for another size.
+    resized_from: Option<u32>,
+    /// The DeepLab output stride the graph runs at.
+    output_stride: OutputStride,
 }
 
 impl std::fmt::Debug for FeatureBackbone {
@@ -180,6 +211,12 @@ pub fn check_input_policy(dir: &Path, manifest: &Manifest, size: usize) -> Resul
 /// Checks a features folder without running it: a readable manifest, `cnn_map` features,
 /// an input policy that serves `size`². Returns the manifest. Call it before loading images.
 pub fn check(dir: &Path, size: usize) -> Result<Manifest> {
+    check_with(dir, size, OutputStride::Eight)
+}
+
+/// [`check`] at a DeepLab output stride: a stride other than 8 needs the DeepLab graph and
+/// sides `16k + 1`.
+pub fn check_with(dir: &Path, size: usize, os: OutputStride) -> Result<Manifest> {
     let manifest = Manifest::load(dir).map_err(|e| FrozenHeadError::Manifest {
         dir: dir.to_path_buf(),
         message: e.to_string(),
@@ -200,28 +237,165 @@ pub fn check(dir: &Path, size: usize) -> Result<Manifest> {
                 spec.kind
             )));
     }
-    check_input_policy(dir, &manifest, size)?;
-    Ok(manifest)
+    let policy = check_input_policy(dir, &manifest, size);
+    if os != OutputStride::Eight {
+        let is_deeplab = matches!(manifest.input.size, SizePolicy::Fixed { .. })
+            && deeplab::read_graph(&manifest.model_file(dir)).is_ok();
+        if !is_deeplab {
+            return Err(FrozenHeadError::InputPolicy {
+                dir: dir.to_path_buf(),
+                size,
+                reason: format!("output stride {} applies to the DeepLab features graph only", os.pixels()),
+                fix: "drop --output-stride, or use --features deeplabv3_ade20k_features".into(),
+            });
+        }
+        os.check_side(size).map_err(|e| FrozenHeadError::InputPolicy {
+            dir: dir.to_path_buf(),
+            size,
+            reason: e.to_string(),
+            fix: "use --size 225, 257, 289 or 321".into(),
+        })?;
+        return Ok(manifest);
+    }
+    match policy {
+        Ok(()) => Ok(manifest),
+        Err(e) => match manifest.input.size {
+            SizePolicy::Fixed { width, height }
+                if width == height && deeplab::read_graph(&manifest.model_file(dir)).is_ok() =>
+            {
+                // The ADE20K DeepLab graph: rewritten to the size at open.
+                freespace_train::deeplab::check_size(size).map_err(|_| {
+                    FrozenHeadError::InputPolicy {
+                        dir: dir.to_path_buf(),
+                        size,
+                        reason: format!(
+                            "it is the DeepLab graph (fixed at {width}×{height}), which is rewritten only to sizes 8k + 1"
+                        ),
+                        fix: "use --size 225, 257, 321 or 513".into(),
+                    }
+                })?;
+                Ok(manifest)
+            }
+            _ => Err(e),
+        },
+    }
+}
+
+/// Checks, before any work, that the features model can be exported with a `(width, height)`
+/// input: a `multiple_of` model at multiples of its multiple, the fixed-size DeepLab graph at
+/// sides `8k + 1`, another fixed-size model only at its own size.
+pub fn check_export_size(dir: &Path, manifest: &Manifest, (width, height): (usize, usize)) -> Result<()> {
+    let err = |reason: String, fix: String| FrozenHeadError::ExportSize {
+        dir: dir.to_path_buf(),
+        width,
+        height,
+        reason,
+        fix,
+    };
+    if width == 0 || height == 0 {
+        return Err(err("a side is zero".into(), "use e.g. --export-size 225x169".into()));
+    }
+    match manifest.input.size {
+        SizePolicy::Fixed { width: fw, height: fh } if (fw as usize, fh as usize) == (width, height) => Ok(()),
+        SizePolicy::Fixed { width: fw, height: fh } => {
+            if deeplab::read_graph(&manifest.model_file(dir)).is_err() {
+                return Err(err(
+                    format!("its input is fixed at {fw}×{fh}"),
+                    format!("use --export-size {fw}x{fh}"),
+                ));
+            }
+            if [width, height].iter().any(|&v| freespace_train::deeplab::check_size(v).is_err()) {
+                return Err(err(
+                    "it is the DeepLab graph, rewritten only to sides 8k + 1".into(),
+                    "use e.g. --export-size 225x169 or 257x193 (4:3)".into(),
+                ));
+            }
+            Ok(())
+        }
+        SizePolicy::MultipleOf { multiple, .. }
+            if multiple == 0 || (width.is_multiple_of(multiple as usize) && height.is_multiple_of(multiple as usize)) =>
+        {
+            Ok(())
+        }
+        SizePolicy::MultipleOf { multiple, .. } => Err(err(
+            format!("its input sides must be multiples of {multiple}"),
+            format!("use e.g. --export-size {}x{}", 7 * multiple, 5 * multiple),
+        )),
+    }
 }
 
 impl FeatureBackbone {
     /// Opens a features folder after [`check`]ing it.
+    /// A fixed-size DeepLab features model asked for another size is rewritten to it
+    /// ([`deeplab::export_features`]).
     pub fn open(dir: &Path, size: usize, threads: usize) -> Result<Self> {
-        let manifest = check(dir, size)?;
+        Self::open_with(dir, size, threads, OutputStride::Eight)
+    }
+
+    /// [`FeatureBackbone::open`] with the DeepLab graph at output stride `os`.
+    pub fn open_with(dir: &Path, size: usize, threads: usize, os: OutputStride) -> Result<Self> {
+        let mut manifest = check_with(dir, size, os)?;
         let onnx = manifest.model_file(dir);
         let rt = |e: &dyn std::fmt::Display| FrozenHeadError::Runtime {
             dir: dir.to_path_buf(),
             message: e.to_string(),
         };
         runtime::init().map_err(|e| rt(&format!("{e} (run scripts/setup.sh)")))?;
-        let session = runtime::session_from_file(&onnx, &SessionConfig::with_threads(threads))
-            .map_err(|e| rt(&e))?;
+        let (graph, resized_from) = match manifest.input.size {
+            SizePolicy::Fixed { width, .. } if width as usize != size || os != OutputStride::Eight => {
+                let g = deeplab::export_features(&onnx, (size, size), os).map_err(|e| rt(&e))?;
+                manifest.input.size = SizePolicy::Fixed {
+                    width: size as u32,
+                    height: size as u32,
+                };
+                (g, Some(width))
+            }
+            _ => (OnnxModel::load(&onnx).map_err(|e| rt(&e))?, None),
+        };
+        let session =
+            runtime::session_from_bytes(&graph.to_bytes(), &SessionConfig::with_threads(threads))
+                .map_err(|e| rt(&e))?;
         Ok(Self {
             session,
             manifest,
             onnx,
             dir: dir.to_path_buf(),
+            graph,
+            resized_from,
+            output_stride: os,
         })
+    }
+
+    /// The model's own fixed side when it was rewritten to the training size.
+    pub fn resized_from(&self) -> Option<u32> {
+        self.resized_from
+    }
+
+    /// The DeepLab output stride the features graph runs at.
+    pub fn output_stride(&self) -> OutputStride {
+        self.output_stride
+    }
+
+    /// The backbone graph for a `(width, height)` input: the session's graph at the training
+    /// square, the DeepLab graph rewritten to another size, or the file of a `multiple_of`
+    /// model (the export sets its input dims).
+    fn graph_at(&self, size: usize, (width, height): (usize, usize)) -> Result<OnnxModel> {
+        let rt = |e: &dyn std::fmt::Display| FrozenHeadError::Runtime {
+            dir: self.dir.clone(),
+            message: e.to_string(),
+        };
+        if (width, height) == (size, size) {
+            return Ok(self.graph.clone());
+        }
+        let own = Manifest::load(&self.dir).map_err(|e| rt(&e))?;
+        check_export_size(&self.dir, &own, (width, height))?;
+        match own.input.size {
+            SizePolicy::Fixed { .. } => {
+                deeplab::export_features(&self.onnx, (width, height), self.output_stride)
+                    .map_err(|e| rt(&e))
+            }
+            SizePolicy::MultipleOf { .. } => Ok(self.graph.clone()),
+        }
     }
 
     /// The model's manifest.
@@ -287,12 +461,22 @@ pub struct PreparedHead {
     pub cache_s: f64,
     /// How the views were fitted (for the export's manifest).
     pub fit: Fit,
+    /// The export's `(width, height)` ([`FrozenHeadConfig::export_size`]).
+    pub export_size: Option<(usize, usize)>,
 }
 
 /// Opens the features model (checking it first), caches `cfg.views` views of every training
 /// image and one plain view of every validation image, and initialises the head.
 pub fn prepare(cfg: &FrozenHeadConfig, train: &[Sample], val: &[Sample]) -> Result<PreparedHead> {
-    let mut bb = FeatureBackbone::open(&cfg.features_dir, cfg.size, cfg.threads)?;
+    let mut bb =
+        FeatureBackbone::open_with(&cfg.features_dir, cfg.size, cfg.threads, cfg.output_stride)?;
+    if let Some(es) = cfg.export_size {
+        let own = Manifest::load(&cfg.features_dir).map_err(|e| FrozenHeadError::Manifest {
+            dir: cfg.features_dir.clone(),
+            message: e.to_string(),
+        })?;
+        check_export_size(&cfg.features_dir, &own, es)?;
+    }
     if train.is_empty() {
         return Err(FrozenHeadError::NoTrainingData);
     }
@@ -342,7 +526,7 @@ pub fn prepare(cfg: &FrozenHeadConfig, train: &[Sample], val: &[Sample]) -> Resu
     let feature_shapes: Vec<Vec<usize>> = first.feats.iter().map(|f| f.dims().to_vec()).collect();
     let chans: Vec<usize> = feature_shapes.iter().map(|d| d[1]).collect();
     let finest = feature_shapes.first().map(|d| d[2]).unwrap_or(1).max(1);
-    let stride = u32::try_from(size / finest).unwrap_or(u32::MAX);
+    let stride = u32::try_from((size + finest / 2) / finest).unwrap_or(u32::MAX);
     let params = head::init_head(&chans, cfg.head_dim, cfg.seed)?;
     Ok(PreparedHead {
         task: FrozenHeadTask {
@@ -357,6 +541,7 @@ pub fn prepare(cfg: &FrozenHeadConfig, train: &[Sample], val: &[Sample]) -> Resu
         views_cached,
         cache_s,
         fit: cfg.fit,
+        export_size: cfg.export_size,
     })
 }
 
@@ -365,11 +550,14 @@ pub fn prepare(cfg: &FrozenHeadConfig, train: &[Sample], val: &[Sample]) -> Resu
 /// the manifest's description.
 pub fn export(prepared: &PreparedHead, features_name: &str, out: &Path) -> Result<PathBuf> {
     let bb = &prepared.backbone;
-    let model = export_frozen_head(
-        &bb.onnx,
+    let size = prepared.task.size;
+    let (width, height) = prepared.export_size.unwrap_or((size, size));
+    let model = export_frozen_head_on(
+        bb.graph_at(size, (width, height))?,
+        &bb.onnx.display().to_string(),
         &bb.manifest,
         &prepared.params.to_host()?,
-        prepared.task.size,
+        (width, height),
     )?;
     model.save(out).map_err(|e| FrozenHeadError::Write {
         path: out.to_path_buf(),
@@ -392,6 +580,10 @@ pub fn export(prepared: &PreparedHead, features_name: &str, out: &Path) -> Resul
         prepared.stride,
     );
     m.input.fit = manifest_fit(prepared.fit);
+    m.input.size = SizePolicy::Fixed {
+        width: width as u32,
+        height: height as u32,
+    };
     m.save(dir).map_err(|e| FrozenHeadError::Write {
         path: dir.join("manifest.toml"),
         message: e.to_string(),

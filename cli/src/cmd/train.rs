@@ -166,6 +166,49 @@ pub struct TrainArgs {
     /// frozen-head: decoder channels.
     #[arg(long, default_value_t = 256)]
     pub(crate) head_dim: usize,
+    /// frozen-head: the exported model's fixed input `WIDTHxHEIGHT` (default: the --size
+    /// square). The head is convolutional: trained on letterboxed squares, it runs on the
+    /// camera's shape, e.g. `225x169` for 4:3 frames (a quarter fewer pixels than 225², the same
+    /// detail). DeepLab features take sides 8k + 1, multiple_of models multiples of theirs.
+    #[arg(long, value_parser = parse_export_size)]
+    pub(crate) export_size: Option<(usize, usize)>,
+    /// frozen-head with the DeepLab features: the backbone's output stride, 8 (as published)
+    /// or 16 (block 6 strides, dilation rates halve: about 1.8× faster; sides 16k + 1).
+    #[arg(long, default_value_t = 8, value_parser = clap::builder::ValueParser::new(parse_output_stride))]
+    pub(crate) output_stride: usize,
+}
+
+/// Parses `--output-stride`: 8 or 16.
+fn parse_output_stride(s: &str) -> std::result::Result<usize, String> {
+    match s.trim() {
+        "8" => Ok(8),
+        "16" => Ok(16),
+        _ => Err(format!("expected 8 or 16, got {s:?}")),
+    }
+}
+
+/// `--output-stride` (8 or 16, as parsed).
+fn output_stride(px: usize) -> freespace_onnx::deeplab::OutputStride {
+    if px == 16 {
+        freespace_onnx::deeplab::OutputStride::Sixteen
+    } else {
+        freespace_onnx::deeplab::OutputStride::Eight
+    }
+}
+
+/// Parses `WIDTHxHEIGHT` (e.g. `225x169`).
+fn parse_export_size(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WIDTHxHEIGHT such as 225x169, got {s:?}"))?;
+    let side = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| format!("expected WIDTHxHEIGHT with positive integers such as 225x169, got {s:?}"))
+    };
+    Ok((side(w)?, side(h)?))
 }
 
 impl TrainArgs {
@@ -206,6 +249,8 @@ impl TrainArgs {
             models: ModelsDir::default(),
             views: 4,
             head_dim: 256,
+            export_size: None,
+            output_stride: 8,
         }
     }
 }
@@ -246,7 +291,13 @@ pub fn run(a: TrainArgs) -> Result<()> {
     };
     if a.arch == Arch::FrozenHead {
         // The features model must serve --size before any photo is read.
-        frozen_head::check(&a.models.dir().join(&a.features), a.size)?;
+        let dir = a.models.dir().join(&a.features);
+        let manifest = frozen_head::check_with(&dir, a.size, output_stride(a.output_stride))?;
+        if let Some(es) = a.export_size {
+            frozen_head::check_export_size(&dir, &manifest, es)?;
+        }
+    } else if a.export_size.is_some() || a.output_stride != 8 {
+        bail!("--export-size and --output-stride apply to --arch frozen-head");
     }
     if a.batch == 0 || a.epochs == 0 {
         bail!("--batch and --epochs must be at least 1");
@@ -468,6 +519,8 @@ fn run_frozen_head(
         seed: a.seed,
         threads: a.threads.unwrap_or(0),
         fit: a.fit.into(),
+        export_size: a.export_size,
+        output_stride: output_stride(a.output_stride),
     };
     let prepared = frozen_head::prepare(&cfg, train, val)?;
     eprintln!(
@@ -482,6 +535,14 @@ fn run_frozen_head(
         .map(|d| format!("{d:?}"))
         .collect();
     eprintln!("features {}: {}", a.features, shapes.join(" "));
+    if let Some(side) = prepared.backbone.resized_from() {
+        eprintln!(
+            "features {}: the DeepLab graph (fixed at {side}²) rewritten to {}² at output stride {}",
+            a.features,
+            a.size,
+            prepared.backbone.output_stride().pixels()
+        );
+    }
     eprintln!(
         "frozen head: {} trainable parameters",
         prepared.params.count_trainable()
