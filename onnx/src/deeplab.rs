@@ -525,6 +525,23 @@ fn set_size(
     Ok(())
 }
 
+/// The `models import`ed ADE20K DeepLab prior `original` (final `Resize` stripped: `logits`
+/// `[1,151,q,q]`, `features`) with its outputs unchanged, rewritten to run at output stride `os` on its `size`² input: the
+/// same semantic prior at about half the cost (hospital labeller with it: 0.838 on all 65, as
+/// with the published stride 8).
+pub fn rewrite_output_stride(
+    original: &Path,
+    size: usize,
+    os: OutputStride,
+) -> Result<OnnxModel, DeeplabExportError> {
+    os.check_side(size)?;
+    let dg = read_graph(original)?;
+    let mut m = dg.model;
+    set_output_stride(&mut m, &dg.nodes, os);
+    set_size(&mut m, size, size, os)?;
+    Ok(m)
+}
+
 /// The ADE20K DeepLab graph `original` (weights unchanged) rewritten as a features model for
 /// a `width`×`height` input (each side `8k + 1`): its one output `features` is the decoder's
 /// feature map after ReLU, before the classifier (`[1, 256, (h − 1)/4 + 1, (w − 1)/4 + 1]`), as

@@ -8,7 +8,7 @@ use freespace_labeller::runtime::{available_or_skip, session_from_bytes, Session
 use freespace_train::candle_core::{Device, Tensor};
 use freespace_train::deeplab::{self, DeeplabConfig};
 
-use super::deeplab::{export, export_features, manifest, read_graph, OutputStride};
+use super::deeplab::{export, export_features, manifest, read_graph, rewrite_output_stride, OutputStride};
 use crate::{data_type, Dim, OnnxModel};
 
 fn shared_deeplab(test: &str) -> Option<PathBuf> {
@@ -326,6 +326,37 @@ fn shared_deeplab_features_at_output_stride_16_keep_the_features() {
     assert!(mean_cos >= 0.95, "{mean_cos}");
     let e = export_features(&src, (249, 249), OutputStride::Sixteen).unwrap_err().to_string();
     assert!(e.contains("16k + 1"), "{e}");
+}
+
+/// The imported prior at output stride 16: same outputs (`logits` `[1,151,129,129]`), and its
+/// walkable-ground decision agrees with the published stride 8 on ≥ 97 % of the cells of a
+/// rendered scene.
+#[test]
+fn shared_deeplab_prior_at_output_stride_16_keeps_its_decisions() {
+    let name = "shared_deeplab_prior_at_output_stride_16_keeps_its_decisions";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let mut imported = OnnxModel::load(&src).unwrap();
+    crate::import::apply_edits("deeplabv3_ade20k", &mut imported).unwrap();
+    let ip = tmp.path().join("imported.onnx");
+    imported.save(&ip).unwrap();
+    let x = scene_input(11, 513);
+    let a = run_ort(&imported, &x, 513, &["logits"]);
+    let b = run_ort(&rewrite_output_stride(&ip, 513, OutputStride::Sixteen).unwrap(), &x, 513, &["logits"]);
+    assert_eq!(b[0].0, a[0].0);
+    let n = 129 * 129;
+    let walk = presets::ADE20K_WALKABLE;
+    let free = |z: &[f32], i: usize| {
+        let m = (0..151).map(|k| z[k * n + i]).fold(f32::NEG_INFINITY, f32::max);
+        let e: Vec<f32> = (0..151).map(|k| (z[k * n + i] - m).exp()).collect();
+        walk.iter().map(|&k| e[k]).sum::<f32>() / e.iter().sum::<f32>() > 0.5
+    };
+    let agree = (0..n).filter(|&i| free(&a[0].1, i) == free(&b[0].1, i)).count() as f64 / n as f64;
+    let frac = (0..n).filter(|&i| free(&a[0].1, i)).count() as f64 / n as f64;
+    eprintln!("prior at stride 16 vs 8: walkable decision agrees on {:.1} % of cells ({:.1} % walkable)", agree * 100.0, frac * 100.0);
+    assert!(agree >= 0.97 && frac > 0.05, "{agree} {frac}");
 }
 
 /// A frozen-head run on the fixed-513² DeepLab features folder at another size: an `8k + 1`
