@@ -136,6 +136,9 @@ pub struct LabellerConfig {
     pub features: Option<String>,
     /// Longer side of the working resolution, pixels (512: models' native scale, DASP fast).
     pub work_long_side: usize,
+    /// Longer side of the depth model's input for a `multiple_of` manifest (`None`: the
+    /// manifest's, 768 for PyDNet++); the policy's realtime profile sets 640.
+    pub depth_long_side: Option<u32>,
     /// Horizontal field of view assumed for photos, degrees.
     pub hfov_deg: f32,
     /// Pipeline parameters.
@@ -158,6 +161,7 @@ impl Default for LabellerConfig {
             semantic_prior: Some(default_semantic_prior().into()),
             features: None,
             work_long_side: 512,
+            depth_long_side: None,
             hfov_deg: Intrinsics::DEFAULT_HFOV_DEG,
             params: PipelineParams::default(),
             threads: 0,
@@ -446,6 +450,8 @@ impl Labeller {
         let feature_model = find(feature_models, "features", &config.features)?;
         let run_depth = |m: &mut DepthModel| -> Result<(DepthMap, f64, String), LabelError> {
             let t0 = Instant::now();
+            // Set on every run: one loaded model may serve configurations of other profiles.
+            m.handle().set_long_side(config.depth_long_side);
             let d = m.predict(&work)?;
             Ok((d, ms(t0), m.handle().name().to_string()))
         };

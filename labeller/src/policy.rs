@@ -249,6 +249,77 @@ impl RoleModels {
     }
 }
 
+/// A named speed/accuracy trade-off of the default pipeline, applied by [`Policy::resolve`]
+/// before the request's own settings (a named model, `flip`, `work_long_side` still win).
+/// `freespace label --profile`, `POST /segment` `profile`, the ROS 2 node's `profile`
+/// parameter (whose default is [`Profile::Realtime`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub enum Profile {
+    /// The measured default: the prior at its full size with the test-time flip, depth at the
+    /// manifest's long side (PyDNet++ 768).
+    #[default]
+    Default,
+    /// The ROS 2 node's budget (p50 ≤ 300 ms for a 640×480 frame on 2 cores, float models):
+    /// the semantic prior at [`REALTIME_PRIOR_SIZE`] ([`realtime_prior_folder`], derived by
+    /// `models install`), one prior run (no flip), depth at long side [`REALTIME_DEPTH_LONG_SIDE`].
+    /// Mean IoU in docs/results.md.
+    Realtime,
+}
+
+/// Input size `(width, height)` of the realtime profile's semantic prior (DeepLab, `8k + 1`
+/// each; letterboxed, landscape 4:3 as a camera frame).
+pub const REALTIME_PRIOR_SIZE: (usize, usize) = (385, 289);
+
+/// Depth model input long side of the realtime profile (PyDNet++'s manifest says 768).
+pub const REALTIME_DEPTH_LONG_SIDE: u32 = 640;
+
+/// Semantic priors the realtime profile has a smaller twin of (the DeepLab graph, which
+/// `freespace_onnx::deeplab::export_prior` can rewrite to another size).
+pub const REALTIME_PRIOR_SOURCES: [&str; 1] = ["deeplabv3_ade20k"];
+
+/// The folder of `prior`'s realtime twin: `<prior>_<W>x<H>` (`deeplabv3_ade20k_385x289`).
+pub fn realtime_prior_folder(prior: &str) -> String {
+    let (w, h) = REALTIME_PRIOR_SIZE;
+    format!("{prior}_{w}x{h}")
+}
+
+impl Profile {
+    /// The names `--profile` and the parameters accept.
+    pub const NAMES: [&'static str; 2] = ["default", "realtime"];
+
+    /// Test-time flip of the semantic prior unless the request says.
+    pub fn flip(self) -> bool {
+        self == Profile::Default
+    }
+
+    /// Depth input long side (`None`: the manifest's).
+    pub fn depth_long_side(self) -> Option<u32> {
+        (self == Profile::Realtime).then_some(REALTIME_DEPTH_LONG_SIDE)
+    }
+}
+
+impl std::fmt::Display for Profile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Profile::Default => "default",
+            Profile::Realtime => "realtime",
+        })
+    }
+}
+
+impl std::str::FromStr for Profile {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "default" => Ok(Profile::Default),
+            "realtime" => Ok(Profile::Realtime),
+            other => Err(format!("unknown profile '{other}' (expected {})", Profile::NAMES.join(" or "))),
+        }
+    }
+}
+
 /// How a request picks the model of one role.
 #[derive(Debug, Clone, PartialEq, Eq, Default)]
 pub enum ModelChoice {
@@ -277,6 +348,8 @@ impl ModelChoice {
 /// What a front end asks for. `LabelRequest::default()` is the measured default pipeline.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LabelRequest {
+    /// Speed/accuracy profile (default: [`Profile::Default`]).
+    pub profile: Profile,
     /// Pipeline variant (`None`: the `params` object's `mode`, else geometric).
     pub mode: Option<Mode>,
     /// k-means clusters (overrides the mode's and the `params` object's k; at least 1).
@@ -295,7 +368,7 @@ pub struct LabelRequest {
     pub features: ModelChoice,
     /// Longer side of the working resolution, pixels (default 512, at least 16).
     pub work_long_side: Option<usize>,
-    /// Test-time flip of the semantic prior (default on).
+    /// Test-time flip of the semantic prior (default: the profile's, on for the default).
     pub flip: Option<bool>,
     /// ONNX Runtime threads per session (0: from the cores). Does not change masks.
     pub threads: usize,
@@ -306,6 +379,7 @@ pub struct LabelRequest {
 impl Default for LabelRequest {
     fn default() -> Self {
         Self {
+            profile: Profile::Default,
             mode: None,
             k: None,
             superpixels: None,
@@ -557,6 +631,7 @@ impl Policy {
         // Semantic prior: only the geometric mode reads one.
         let prior = if mode_uses_semantic_prior(mode) {
             match &req.semantic_prior {
+                ModelChoice::Default if req.profile == Profile::Realtime => self.realtime_prior(&mut notes),
                 ModelChoice::Default => self.roles.semantic_prior.clone(),
                 ModelChoice::None => None,
                 ModelChoice::Named(n) => self.available_one(
@@ -698,7 +773,8 @@ impl Policy {
             work_long_side,
             params,
             threads: req.threads,
-            semantic_flip: req.flip.unwrap_or(true),
+            depth_long_side: req.profile.depth_long_side(),
+            semantic_flip: req.flip.unwrap_or(req.profile.flip()),
             concurrent_models: req.concurrent_models,
             ..LabellerConfig::default()
         };
@@ -707,6 +783,30 @@ impl Policy {
             notes,
             warning,
         })
+    }
+
+    /// The realtime profile's semantic prior: the installed default's smaller twin
+    /// ([`realtime_prior_folder`]) when `models install` derived it, else the default itself
+    /// (slower), with a note saying how to get the twin.
+    fn realtime_prior(&self, notes: &mut Vec<String>) -> Option<String> {
+        let default = self.roles.semantic_prior.clone()?;
+        let base = default.strip_suffix("_int8").unwrap_or(&default);
+        if !REALTIME_PRIOR_SOURCES.contains(&base) {
+            notes.push(format!(
+                "profile realtime: the semantic prior '{default}' has no smaller twin (only {} has); it runs at its own size",
+                REALTIME_PRIOR_SOURCES.join(", ")
+            ));
+            return Some(default);
+        }
+        let twin = realtime_prior_folder(base);
+        if folder_role(&self.models_dir, &twin) == Some(Role::SemanticPrior) {
+            return Some(twin);
+        }
+        notes.push(format!(
+            "profile realtime: '{twin}' is not in {}: the prior '{default}' runs at its own size, slower (`freespace models install` derives it)",
+            self.models_dir.display()
+        ));
+        Some(default)
     }
 
     /// The mode's preset, the `params` object merged over it, then `k` and `superpixels`.
@@ -1093,6 +1193,100 @@ mod tests {
             (d.work_long_side, d.semantic_flip, d.concurrent_models),
             (512, true, true)
         );
+    }
+
+    #[test]
+    fn realtime_profile_takes_the_smaller_prior_one_run_and_smaller_depth() {
+        let t = full_install();
+        let realtime = LabelRequest {
+            profile: Profile::Realtime,
+            ..LabelRequest::default()
+        };
+        // Before `models install` derived the twin: the full prior, with a note naming the fix;
+        // still one prior run and the smaller depth input.
+        for int8 in [true, false] {
+            let r = Policy::scan_with(t.path(), int8).resolve(&realtime).unwrap();
+            let full = if int8 { "deeplabv3_ade20k_int8" } else { "deeplabv3_ade20k" };
+            assert_eq!(r.config.semantic_prior.as_deref(), Some(full));
+            assert!(
+                r.notes.iter().any(|n| n.contains("deeplabv3_ade20k_385x289") && n.contains("models install")),
+                "{:?}",
+                r.notes
+            );
+            assert_eq!(
+                (r.config.semantic_flip, r.config.depth_long_side),
+                (false, Some(REALTIME_DEPTH_LONG_SIDE))
+            );
+        }
+        // With it: the twin, for the float and the int8 default alike; depth as the default.
+        let twin = realtime_prior_folder("deeplabv3_ade20k");
+        assert_eq!(twin, "deeplabv3_ade20k_385x289");
+        install(t.path(), &twin, presets::deeplab_prior());
+        for int8 in [true, false] {
+            let p = Policy::scan_with(t.path(), int8);
+            let r = p.resolve(&realtime).unwrap();
+            assert_eq!(r.config.semantic_prior.as_deref(), Some(twin.as_str()));
+            assert_eq!(r.config.depth, p.resolve(&LabelRequest::default()).unwrap().config.depth);
+            assert!(!r.notes.iter().any(|n| n.contains("profile")), "{:?}", r.notes);
+        }
+        let p = Policy::scan_with(t.path(), false);
+        // The default profile is unchanged by the twin's presence.
+        let d = p.resolve(&LabelRequest::default()).unwrap().config;
+        assert_eq!(
+            (d.semantic_prior.as_deref(), d.semantic_flip, d.depth_long_side),
+            (Some("deeplabv3_ade20k"), true, None)
+        );
+        // The request's own settings win over the profile's.
+        let r = p
+            .resolve(&LabelRequest {
+                flip: Some(true),
+                semantic_prior: ModelChoice::Named("deeplabv3_ade20k".into()),
+                work_long_side: Some(384),
+                ..realtime.clone()
+            })
+            .unwrap()
+            .config;
+        assert_eq!(
+            (r.semantic_prior.as_deref(), r.semantic_flip, r.work_long_side),
+            (Some("deeplabv3_ade20k"), true, 384)
+        );
+        let none = p
+            .resolve(&LabelRequest {
+                semantic_prior: ModelChoice::None,
+                ..realtime.clone()
+            })
+            .unwrap()
+            .config;
+        assert_eq!(none.semantic_prior, None);
+        // A mode without a prior gets none; its depth still runs at the profile's size.
+        let paper = p
+            .resolve(&LabelRequest {
+                mode: Some(Mode::Paper),
+                ..realtime.clone()
+            })
+            .unwrap()
+            .config;
+        assert_eq!(
+            (paper.semantic_prior, paper.depth_long_side),
+            (None, Some(REALTIME_DEPTH_LONG_SIDE))
+        );
+        // A prior without a twin (the hub's SegFormer) runs as it is, said once.
+        let t2 = tempfile::tempdir().unwrap();
+        install(t2.path(), "segformer_b0_ade", presets::deeplab_prior());
+        let r = Policy::scan_with(t2.path(), false).resolve(&realtime).unwrap();
+        assert_eq!(r.config.semantic_prior.as_deref(), Some("segformer_b0_ade"));
+        assert!(
+            r.notes.iter().any(|n| n.contains("no smaller twin")),
+            "{:?}",
+            r.notes
+        );
+        // Names.
+        for p in [Profile::Default, Profile::Realtime] {
+            assert_eq!(p.to_string().parse::<Profile>(), Ok(p));
+        }
+        assert_eq!(" Realtime ".parse::<Profile>(), Ok(Profile::Realtime));
+        let e = "fast".parse::<Profile>().unwrap_err();
+        assert!(e.contains("'fast'") && e.contains("default or realtime"), "{e}");
     }
 
     #[test]
