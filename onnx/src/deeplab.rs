@@ -25,7 +25,8 @@ use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
 use freespace_labeller::models::manifest::{
-    Activation, ColorRange, Fit, InputSpec, Layout, LogitGrid, Role, SegmenterSpec, SizePolicy,
+    Activation, ColorRange, Fit, InputSpec, Layout, LogitGrid, Role, SegmenterSpec,
+    SemanticPriorSpec, SizePolicy,
 };
 use freespace_labeller::models::Manifest;
 use freespace_train::deeplab::{self, DeeplabConfig};
@@ -237,7 +238,21 @@ pub fn export(
     host: &[(String, Vec<usize>, Vec<f32>)],
     size: usize,
 ) -> Result<OnnxModel, DeeplabExportError> {
-    deeplab::check_size(size).map_err(|e| DeeplabExportError::Size(e.to_string()))?;
+    export_sized(original, cfg, host, size, size)
+}
+
+/// [`export`] at `width × height` (each `8k + 1`): output `[1, 2, qh, qw]`. A landscape size
+/// (e.g. 513 × 385 for 4:3 frames) keeps the scale of the 513² model with less padding.
+pub fn export_sized(
+    original: &Path,
+    cfg: &DeeplabConfig,
+    host: &[(String, Vec<usize>, Vec<f32>)],
+    width: usize,
+    height: usize,
+) -> Result<OnnxModel, DeeplabExportError> {
+    for size in [width, height] {
+        deeplab::check_size(size).map_err(|e| DeeplabExportError::Size(e.to_string()))?;
+    }
     cfg.validate()
         .map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
     let dg = read_graph(original)?;
@@ -297,7 +312,7 @@ pub fn export(
     // 3. The head: grouped log-sum-exp of the classifier's logits at stride 4.
     let cls_old = conv_out["classifier"].clone();
     let cls = "head/ade_logits".to_string();
-    let q = deeplab::logit_size(size) as i64;
+    let (qw, qh) = (deeplab::logit_size(width) as i64, deeplab::logit_size(height) as i64);
     let free: Vec<i64> = cfg.free_classes.iter().map(|&c| c as i64).collect();
     let other: Vec<i64> = (0..deeplab::NUM_CLASSES as i64)
         .filter(|c| !free.contains(c))
@@ -368,12 +383,12 @@ pub fn export(
         g.output.push(value_info(
             "logits",
             data_type::FLOAT,
-            &[Dim::Fixed(1), Dim::Fixed(2), Dim::Fixed(q), Dim::Fixed(q)],
+            &[Dim::Fixed(1), Dim::Fixed(2), Dim::Fixed(qh), Dim::Fixed(qw)],
         ));
     }
     m.prune();
     // 4. Size-dependent constants.
-    set_size(&mut m, size, size, OutputStride::Eight)?;
+    set_size(&mut m, width, height, OutputStride::Eight)?;
     Ok(m)
 }
 
@@ -629,6 +644,60 @@ pub fn manifest(file: &str, size: usize) -> Manifest {
         }),
         semantic_prior: None,
     }
+}
+
+/// The ADE20K DeepLab semantic prior of folder `prior_dir` rewritten to run at `width ×
+/// height` (each `8k + 1`) with its own weights, and the semantic-prior manifest of the result
+/// (file `file`): the walkable-ground logits grouped by log-sum-exp into `[other, walkable]`
+/// (`floor_classes = [1]`, 2 classes), whose soft-max is exactly the prior's sum of the
+/// walkable classes' probabilities; the same input range, letterbox and `align_corners` grid.
+/// `models install` writes the faster prior of the policy's realtime profile with it.
+pub fn export_prior(
+    prior_dir: &Path,
+    width: usize,
+    height: usize,
+    file: &str,
+) -> Result<(OnnxModel, Manifest), DeeplabExportError> {
+    let base = open_base(prior_dir).map_err(|e| DeeplabExportError::Onnx(OnnxError::Invalid(e)))?;
+    let prior = Manifest::load(prior_dir)
+        .map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
+    let cfg = DeeplabConfig::new(base.free_classes.clone());
+    let m = export_sized(&base.onnx, &cfg, &base.tensors, width, height)?;
+    let folder = prior_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("deeplabv3_ade20k");
+    let manifest = Manifest {
+        role: Role::SemanticPrior,
+        file: file.into(),
+        name: None,
+        description: format!(
+            "{folder} at {width}x{height} letterbox (same weights; the walkable classes {:?} grouped by log-sum-exp into [other, walkable] logits [1,2,{},{}], stride 4, align_corners)",
+            base.free_classes,
+            deeplab::logit_size(height),
+            deeplab::logit_size(width)
+        ),
+        source: format!("derived from ../{folder} by `freespace models install`"),
+        input: InputSpec {
+            size: SizePolicy::Fixed {
+                width: width as u32,
+                height: height as u32,
+            },
+            fit: Fit::Letterbox,
+            ..prior.input.clone()
+        },
+        depth: None,
+        features: None,
+        segmenter: None,
+        semantic_prior: Some(SemanticPriorSpec {
+            output: "logits".into(),
+            floor_classes: vec![1],
+            activation: Activation::Softmax,
+            num_classes: Some(2),
+            grid: LogitGrid::AlignCorners,
+        }),
+    };
+    Ok((m, manifest))
 }
 
 /// The fine-tuning start point `freespace train --arch deeplabv3-ade` reads from a model folder

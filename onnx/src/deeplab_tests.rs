@@ -8,7 +8,9 @@ use freespace_labeller::runtime::{available_or_skip, session_from_bytes, Session
 use freespace_train::candle_core::{Device, Tensor};
 use freespace_train::deeplab::{self, DeeplabConfig};
 
-use super::deeplab::{export, export_features, manifest, read_graph, rewrite_output_stride, OutputStride};
+use super::deeplab::{
+    export, export_features, export_prior, manifest, read_graph, rewrite_output_stride, OutputStride,
+};
 use crate::{data_type, Dim, OnnxModel};
 
 fn shared_deeplab(test: &str) -> Option<PathBuf> {
@@ -396,4 +398,98 @@ fn deeplab_reading_refuses_other_graphs_and_sizes() {
     );
     let e = export(&p, &cfg(), &[], 320).unwrap_err().to_string();
     assert!(e.contains("8k + 1"), "{e}");
+}
+
+/// The realtime profile's prior twin ([`export_prior`], written by
+/// [`crate::import::derive_realtime_priors`]): at 513² it gives the imported prior's floor
+/// probability through `SemanticPriorModel` (the 2-class grouping is exact), and at the
+/// landscape 385 × 289 ONNX Runtime's grouped logits equal the candle forward at that size (the
+/// size edits are right for unequal sides). The derive step writes it once, leaves it alone
+/// when fresh, and derives no walkable segmenter from it.
+#[test]
+fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
+    let name = "shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let models = tmp.path();
+    let prior_dir = models.join("deeplabv3_ade20k");
+    std::fs::create_dir_all(&prior_dir).unwrap();
+    let mut imported = OnnxModel::load(&src).unwrap();
+    crate::import::apply_edits("deeplabv3_ade20k", &mut imported).unwrap();
+    imported.save(&prior_dir.join("model.onnx")).unwrap();
+    presets::deeplab_prior().save(&prior_dir).unwrap();
+    // (a) 513²: the same probability as the 151-class prior.
+    let (m, man) = export_prior(&prior_dir, 513, 513, "model.onnx").unwrap();
+    let same = models.join("twin513");
+    m.save(&same.join("model.onnx")).unwrap();
+    man.save(&same).unwrap();
+    let sc = SessionConfig::with_threads(2);
+    let mut prior = SemanticPriorModel::open(&prior_dir, &sc).unwrap();
+    let mut twin = SemanticPriorModel::open(&same, &sc).unwrap();
+    for (seed, w, h) in [(0u64, 640usize, 480usize), (1, 480, 640)] {
+        let scene = freespace_core::scene::render(&freespace_core::scene::SceneParams {
+            seed,
+            width: w,
+            height: h,
+            ..Default::default()
+        });
+        let a = prior.predict(&scene.rgb).unwrap().probability;
+        let b = twin.predict(&scene.rgb).unwrap().probability;
+        let d = max_abs(&a, &b);
+        eprintln!("scene {seed} {w}x{h}: twin at 513² vs prior, max |dP| {d:.2e}");
+        assert!(d <= 1e-3, "{d}");
+    }
+    // (b) 385 × 289 against candle.
+    let (w, h) = (385usize, 289usize);
+    let (m, man) = export_prior(&prior_dir, w, h, "model.onnx").unwrap();
+    assert_eq!(
+        man.input.size,
+        freespace_labeller::models::manifest::SizePolicy::Fixed { width: 385, height: 289 }
+    );
+    let img = crate::quantize::procedural_scenes(3).pop().expect("scene");
+    let img = preprocess::resize_rgb(&img, w, h);
+    let n = w * h;
+    let mut x = vec![0f32; 3 * n];
+    for (i, px) in img.as_raw().chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            x[c * n + i] = px[c] as f32 / 127.5 - 1.0;
+        }
+    }
+    let mut s = session_from_bytes(&m.to_bytes(), &sc).expect("session");
+    let t = ort::value::Tensor::from_array(([1usize, 3, h, w], x.clone().into_boxed_slice())).unwrap();
+    let res = s.run(ort::inputs!["image" => t]).unwrap();
+    let (shape, got) = res["logits"].try_extract_tensor::<f32>().unwrap();
+    let (qw, qh) = (deeplab::logit_size(w) as i64, deeplab::logit_size(h) as i64);
+    assert_eq!(shape.to_vec(), vec![1, 2, qh, qw]);
+    let c = cfg();
+    let dg = read_graph(&prior_dir.join("model.onnx")).unwrap();
+    let p = c.load(&dg.tensors).unwrap();
+    let xt = Tensor::from_vec(x, (1, 3, h, w), &Device::Cpu).unwrap();
+    let o = deeplab::forward_parts(&c, &p, &xt).unwrap();
+    let want = deeplab::group_logits(&c, &o.ade_logits)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let d = max_abs(got, &want);
+    eprintln!("twin at {w}x{h} vs candle: max abs logit difference {d:.2e}");
+    assert!(d <= 1e-3, "{d}");
+    // (c) The derive step: written once, then present; no `_walkable` segmenter of the twin.
+    let folder = freespace_labeller::policy::realtime_prior_folder("deeplabv3_ade20k");
+    let first = crate::import::derive_realtime_priors(models).unwrap();
+    assert!(first.iter().any(|l| l.contains(&folder) && l.contains("385x289")), "{first:?}");
+    let again = crate::import::derive_realtime_priors(models).unwrap();
+    assert_eq!(again, vec![format!("  {folder}: present")]);
+    let mut rt = SemanticPriorModel::open(&models.join(&folder), &sc).unwrap();
+    let scene = freespace_core::scene::render(&freespace_core::scene::SceneParams::default());
+    let pr = rt.predict(&scene.rgb).unwrap().probability;
+    assert_eq!(pr.len(), scene.rgb.width() * scene.rgb.height());
+    assert!(pr.iter().all(|v| (0.0..=1.0).contains(v)));
+    let walk = crate::import::derive_walkable_segmenters(models).unwrap();
+    assert!(!walk.iter().any(|l| l.contains(&format!("{folder}_walkable"))), "{walk:?}");
+    assert!(models.join("deeplabv3_ade20k_walkable").is_dir());
+    assert!(!models.join(format!("{folder}_walkable")).exists());
 }

@@ -58,6 +58,14 @@ pub enum ImportError {
         /// What went wrong.
         source: QuantizeFolderError,
     },
+    /// Deriving a model folder from an installed one failed.
+    #[error("deriving {folder}: {message}")]
+    Derive {
+        /// The folder being written.
+        folder: String,
+        /// What went wrong.
+        message: String,
+    },
     /// None of the expected files is in the source folder.
     #[error("none of the expected models ({}) are in {}", .expected.join(", "), .from.display())]
     NothingFound {
@@ -225,6 +233,55 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
     Ok(lines)
 }
 
+/// Writes the realtime profile's semantic prior beside each installed prior it has a twin of
+/// ([`freespace_labeller::policy::REALTIME_PRIOR_SOURCES`]): `<prior>_<W>x<H>`
+/// ([`freespace_labeller::policy::realtime_prior_folder`]), the same DeepLab weights rewritten
+/// to run at [`freespace_labeller::policy::REALTIME_PRIOR_SIZE`]
+/// ([`crate::deeplab::export_prior`]). An existing twin is rewritten only when its source's
+/// model file or manifest is newer. Returns a line per folder.
+pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportError> {
+    use freespace_labeller::models::{manifest::manifest_path, Manifest, Role};
+    use freespace_labeller::policy::{realtime_prior_folder, REALTIME_PRIOR_SIZE, REALTIME_PRIOR_SOURCES};
+    let mut lines = Vec::new();
+    for src in REALTIME_PRIOR_SOURCES {
+        let dir = models_dir.join(src);
+        let Ok(prior) = Manifest::load(&dir) else {
+            continue;
+        };
+        if prior.role != Role::SemanticPrior {
+            continue;
+        }
+        let name = realtime_prior_folder(src);
+        let out = models_dir.join(&name);
+        let (file, src_file) = (out.join("model.onnx"), prior.model_file(&dir));
+        if is_model_folder(&out)
+            && as_new_as(&file, &src_file)
+            && as_new_as(&manifest_path(&out), &manifest_path(&dir))
+        {
+            lines.push(format!("  {name}: present"));
+            continue;
+        }
+        let (w, h) = REALTIME_PRIOR_SIZE;
+        let derive = |message: String| ImportError::Derive {
+            folder: name.clone(),
+            message,
+        };
+        let (m, manifest) = crate::deeplab::export_prior(&dir, w, h, "model.onnx")
+            .map_err(|e| derive(e.to_string()))?;
+        std::fs::create_dir_all(&out).map_err(|e| derive(e.to_string()))?;
+        let _ = std::fs::remove_file(&file);
+        m.save(&file).map_err(|source| ImportError::Onnx {
+            path: file.clone(),
+            source,
+        })?;
+        manifest.save(&out)?;
+        lines.push(format!(
+            "  {name}: semantic prior = {src} at {w}x{h} (the realtime profile's; same weights)"
+        ));
+    }
+    Ok(lines)
+}
+
 /// Writes `<prior>_walkable`, a segmenter manifest over each installed semantic prior's
 /// walkable-ground classes ([`presets::walkable_segmenter`]: same ONNX file, no copy, no
 /// training), so `method=model` and `freespace predict` work on every install with a prior.
@@ -240,7 +297,11 @@ pub fn derive_walkable_segmenters(models_dir: &Path) -> Result<Vec<String>, Mani
         let Ok(prior) = Manifest::load(&dir) else {
             continue;
         };
-        if prior.role != Role::SemanticPrior {
+        // The realtime profile's smaller twin of a prior is not a segmenter of its own.
+        let twin = freespace_labeller::policy::REALTIME_PRIOR_SOURCES
+            .iter()
+            .any(|p| freespace_labeller::policy::realtime_prior_folder(p) == folder);
+        if prior.role != Role::SemanticPrior || twin {
             continue;
         }
         let Some(seg) = presets::walkable_segmenter(&prior, &folder) else {

@@ -692,15 +692,12 @@ pub struct Outputs {
     pub ade_logits: Tensor,
 }
 
-/// Backbone, ASPP, decoder and 151-class classifier on `x` `[B, 3, S, S]` (values in `[-1, 1]`).
+/// Backbone, ASPP, decoder and 151-class classifier on `x` `[B, 3, H, W]` (values in `[-1, 1]`;
+/// each side `8k + 1`, training uses squares).
 pub fn forward_parts(cfg: &DeeplabConfig, p: &Params, x: &Tensor) -> Result<Outputs, TrainError> {
     let (_, _, h, w) = x.dims4()?;
-    if h != w {
-        return Err(TrainError::Config(format!(
-            "deeplab input must be square, got {h}x{w}"
-        )));
-    }
     check_size(h)?;
+    check_size(w)?;
     let specs = convs();
     let spec = |n: &str| {
         specs

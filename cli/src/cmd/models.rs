@@ -175,9 +175,12 @@ pub fn run(command: ModelsCommand) -> Result<()> {
     }
 }
 
-/// Keeps a walkable-ground segmenter beside every semantic prior (as `install` does).
+/// Keeps the realtime profile's smaller prior and a walkable-ground segmenter beside every
+/// semantic prior (as `install` does).
 fn derive_segmenters(models_dir: &Path) -> Result<()> {
-    for line in freespace_onnx::import::derive_walkable_segmenters(models_dir)? {
+    let realtime = freespace_onnx::import::derive_realtime_priors(models_dir)?;
+    let walkable = freespace_onnx::import::derive_walkable_segmenters(models_dir)?;
+    for line in realtime.into_iter().chain(walkable) {
         if !line.ends_with(": present") {
             println!("{line}");
         }
