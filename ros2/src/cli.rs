@@ -8,6 +8,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result};
 use clap::Args;
+use freespace_labeller::policy::Profile;
 
 use crate::names::{parse_remap, Remap};
 use crate::node::{self, NodeConfig};
@@ -97,6 +98,10 @@ pub struct Ros2Args {
     /// Serve Prometheus /metrics on this TCP port (every interface) [default: off].
     #[arg(long)]
     pub metrics_port: Option<u16>,
+    /// Speed/accuracy profile of --method auto: realtime (the semantic prior at 385x289, no
+    /// flip, depth at long side 640) or default (as `freespace label`) [default: realtime].
+    #[arg(long, value_parser = parse_profile)]
+    pub profile: Option<Profile>,
     /// Pipeline mode: default (geometric), paper, tsutsui.
     #[arg(long)]
     pub mode: Option<String>,
@@ -148,7 +153,7 @@ impl Ros2Args {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { p.$f = Some(v.clone()); } )* };
         }
         set!(namespace, image_topic, compressed, sync_tolerance_ms, method, workers, reliable, overlay, max_pixels, stats_period_s, work_size, no_flip, threads);
-        set!(grid, grid_resolution, grid_length, grid_width, camera_height, camera_pitch, diagnostics_period_s);
+        set!(grid, grid_resolution, grid_length, grid_width, camera_height, camera_pitch, diagnostics_period_s, profile);
         set_opt!(depth_topic, camera_info_topic, metrics_port, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
         if p.workers == 0 {
             anyhow::bail!("workers must be at least 1");
@@ -161,6 +166,11 @@ impl Ros2Args {
     pub fn config(&self) -> Result<NodeConfig> {
         Ok(NodeConfig { params: self.params()?, remaps: self.remap.clone(), domain_id: self.domain_id, networks: self.network.clone() })
     }
+}
+
+/// `--profile`: the policy's names (`default`, `realtime`).
+fn parse_profile(s: &str) -> Result<Profile, String> {
+    s.parse()
 }
 
 /// Runs the node until SIGINT or SIGTERM; then finishes the frames in flight, publishes them

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use freespace_labeller::policy::Profile;
 use serde::Deserialize;
 
 /// The node's name: outputs are `~/mask` = `/<namespace>/freespace/mask`.
@@ -70,6 +71,9 @@ pub struct Params {
     pub diagnostics_period_s: f64,
     /// TCP port of the Prometheus `/metrics` listener (every interface); none (default): off.
     pub metrics_port: Option<u16>,
+    /// Speed/accuracy profile of method `auto` (default `realtime`: the policy's
+    /// [`Profile::Realtime`], the node's latency budget; `default`: as `freespace label`).
+    pub profile: Profile,
     /// Pipeline mode: default (geometric), paper, tsutsui.
     pub mode: Option<String>,
     /// k-means clusters.
@@ -86,7 +90,8 @@ pub struct Params {
     pub features: Option<String>,
     /// Longer side of the working resolution (default 512).
     pub work_size: usize,
-    /// Run the semantic prior once (no mirrored second run).
+    /// Run the semantic prior once (no mirrored second run); false: as the profile says
+    /// (`realtime` runs it once anyway).
     pub no_flip: bool,
     /// ONNX Runtime threads per session (0: from the cores).
     pub threads: usize,
@@ -117,6 +122,7 @@ impl Default for Params {
             camera_pitch: 0.0,
             diagnostics_period_s: 1.0,
             metrics_port: None,
+            profile: Profile::Realtime,
             mode: None,
             k: None,
             superpixels: None,
@@ -193,6 +199,10 @@ mod tests {
         assert!(format!("{e:#}").contains("image_topik"), "{e:#}");
         assert!(from_yaml("other:\n  ros__parameters: {}\n", "/").is_err());
         let p = from_yaml("/robot/freespace:\n  ros__parameters:\n    k: 4\n", "/robot").unwrap();
-        assert_eq!(p.k, Some(4));
+        assert_eq!((p.k, p.profile), (Some(4), Profile::Realtime));
+        let p = from_yaml("freespace:\n  ros__parameters:\n    profile: default\n", "/").unwrap();
+        assert_eq!(p.profile, Profile::Default);
+        let e = from_yaml("freespace:\n  ros__parameters:\n    profile: fast\n", "/").unwrap_err();
+        assert!(format!("{e:#}").contains("fast") && format!("{e:#}").contains("realtime"), "{e:#}");
     }
 }

@@ -30,6 +30,7 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
         None => None,
     };
     Ok(LabelRequest {
+        profile: p.profile,
         mode,
         k: p.k,
         superpixels: p.superpixels,
@@ -39,7 +40,7 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
         semantic_prior: ModelChoice::from_arg(p.semantic_prior.as_deref()),
         features: ModelChoice::from_arg(p.features.as_deref()),
         work_long_side: Some(p.work_size),
-        flip: Some(!p.no_flip),
+        flip: p.no_flip.then_some(false),
         threads: p.threads,
         concurrent_models: p.workers <= 1,
     })

@@ -179,8 +179,11 @@ fn masks_over_cyclonedds_equal_freespace_label() {
     let (w, h) = (640, 480);
     let frames: Vec<RgbImage> = (0..3).map(|seed| render(&SceneParams { width: w, height: h, seed, ..Default::default() }).rgb).collect();
 
-    // What `freespace label` gives for these frames: the same policy request and labeller.
-    let resolved = labeller_config(&models, &label_request(&params).unwrap()).unwrap();
+    // What `freespace label --profile realtime` gives for these frames (the node's default
+    // profile): the same policy request and labeller.
+    let request = label_request(&params).unwrap();
+    assert_eq!(request.profile, freespace_labeller::policy::Profile::Realtime);
+    let resolved = labeller_config(&models, &request).unwrap();
     let mut labeller = Labeller::from_models_dir(&models, resolved.config).unwrap();
     let labelled: Vec<_> = frames.iter().map(|f| labeller.label(f, None).unwrap()).collect();
     let expected: Vec<Vec<u8>> = labelled.iter().map(|l| l.mask.as_slice().iter().map(|&b| b as u8).collect()).collect();

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 use freespace_ros2::annotate::{annotate, AnnotateConfig, AnnotateProgress};
+use freespace_labeller::policy::Profile;
 use freespace_ros2::params::{Method, Params};
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -78,12 +79,21 @@ pub struct AnnotateArgs {
     /// Run the semantic prior once (no mirrored second run).
     #[arg(long)]
     no_flip: bool,
+    /// Speed/accuracy profile: `default` (as `freespace label`) or `realtime` (the ROS 2
+    /// node's default; as `freespace label --profile realtime`).
+    #[arg(long, default_value = "default", value_parser = parse_profile)]
+    profile: Profile,
     /// Pixel cap per frame.
     #[arg(long, default_value_t = 40_000_000)]
     max_pixels: usize,
     /// No progress bar.
     #[arg(long, short)]
     quiet: bool,
+}
+
+/// `--profile`: the policy's names.
+fn parse_profile(s: &str) -> Result<Profile, String> {
+    s.parse()
 }
 
 impl AnnotateArgs {
@@ -110,6 +120,7 @@ impl AnnotateArgs {
             features: self.features.clone(),
             work_size: self.work_size,
             no_flip: self.no_flip,
+            profile: self.profile,
             ..Params::default()
         };
         Ok(AnnotateConfig { logs: self.logs.clone(), out: self.out.clone(), image_topic: self.image_topic.clone(), params })

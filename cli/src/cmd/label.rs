@@ -9,7 +9,7 @@ use clap::Args;
 use freespace_core::pipeline::Mode;
 use freespace_labeller::batch::{collect_images, label_batch, BatchOptions};
 use freespace_labeller::eval::write_file;
-use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
+use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice, Profile};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ModelsDir;
@@ -81,11 +81,21 @@ pub struct LabelArgs {
     /// Run the semantic prior once (no mirrored second run): faster, slightly less accurate.
     #[arg(long)]
     no_flip: bool,
+    /// Speed/accuracy profile: `default` (the measured default), or `realtime` (the ROS 2
+    /// node's default: the semantic prior at 385x289 from `models install`, no flip, depth at
+    /// long side 640; docs/results.md).
+    #[arg(long, default_value = "default", value_parser = parse_profile)]
+    profile: Profile,
     /// Run the depth model and the semantic prior one after the other, each with every core
     /// (default with --jobs 1 and --no-flip: at the same time, each with half of the cores;
     /// same masks).
     #[arg(long)]
     sequential_models: bool,
+}
+
+/// `--profile`: `Profile`'s own parser (the names the ROS 2 node's `profile` takes too).
+fn parse_profile(s: &str) -> Result<Profile, String> {
+    s.parse()
 }
 
 /// `--mode`: `Mode`'s own parser (the names `POST /segment` takes too).
@@ -104,6 +114,7 @@ impl LabelArgs {
             None => None,
         };
         Ok(LabelRequest {
+            profile: self.profile,
             mode: self.mode,
             k: self.k,
             superpixels: self.superpixels,
@@ -113,7 +124,7 @@ impl LabelArgs {
             semantic_prior: ModelChoice::from_arg(self.semantic_prior.as_deref()),
             features: ModelChoice::from_arg(self.features.as_deref()),
             work_long_side: Some(self.work_size),
-            flip: Some(!self.no_flip),
+            flip: self.no_flip.then_some(false),
             threads: 0,
             concurrent_models: !self.sequential_models && self.jobs <= 1,
         })
