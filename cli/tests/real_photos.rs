@@ -4,6 +4,7 @@
 //! the ADE20K floor class alone (0.801) — and ≥ 0.85 on the `val` split; and without any
 //! semantic model, `freespace label` (depth + its per-photo appearance model) must stay near
 //! 0.70 and `freespace self-train` (self-trained on those masks) must reach the 0.70.
+//! `--profile realtime` (the ROS 2 node's default) must reach the same 0.83 / 0.85.
 //!
 //! Skips with a message when `../shared/data/hospital` or the imported models
 //! (`scripts/setup.sh` imports them from `../shared/models`) are absent.
@@ -93,6 +94,36 @@ fn hospital_default_mode_reaches_the_target() {
         &s(&data.join("val.txt")),
     ]));
     println!("hospital default mode: all 65 mean IoU {all:.3}, val {val:.3}");
+    assert!(all >= 0.83, "all 65: mean IoU {all:.3} < 0.83");
+    assert!(val >= 0.85, "val: mean IoU {val:.3} < 0.85");
+}
+
+/// The realtime profile (the ROS 2 node's default) keeps the same target: its smaller prior,
+/// one prior run and smaller depth input cost no more than that (docs/results.md).
+#[test]
+fn hospital_realtime_profile_reaches_the_target() {
+    let Some(data) = hospital(
+        "hospital_realtime_profile_reaches_the_target",
+        &["pydnet_indoor", "deeplabv3_ade20k_385x289"],
+    ) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("masks");
+    let (images, masks) = (data.join("images"), data.join("masks"));
+    let s = |p: &Path| p.display().to_string();
+    run(&["label", &s(&images), "--out", &s(&out), "--jobs", "2", "--profile", "realtime"]);
+    let all = mean_iou(&run(&["eval", "--pred", &s(&out), "--gt", &s(&masks)]));
+    let val = mean_iou(&run(&[
+        "eval",
+        "--pred",
+        &s(&out),
+        "--gt",
+        &s(&masks),
+        "--list",
+        &s(&data.join("val.txt")),
+    ]));
+    println!("hospital realtime profile: all 65 mean IoU {all:.3}, val {val:.3}");
     assert!(all >= 0.83, "all 65: mean IoU {all:.3} < 0.83");
     assert!(val >= 0.85, "val: mean IoU {val:.3} < 0.85");
 }
