@@ -26,6 +26,12 @@
 //! | `paper` | [`PipelineParams::paper`] (k = 5) | depth with a prior (int8 where it pays: hospital 0.038 int8, 0.029 float) | not used | token features |
 //! | `tsutsui` | [`PipelineParams::tsutsui`] (k = 4, SLIC) | not used (RGB only) | not used | token features |
 //!
+//! A [`Profile`] trades accuracy for speed before any override: `default` is the table above;
+//! `realtime` (the ROS 2 node's default, `--profile realtime`) takes the prior's 385×289 twin
+//! (`deeplabv3_ade20k_385x289`, derived by `models install`), one prior run and depth at long
+//! side 640 — hospital 0.8375 train / 0.862 val / 0.842 all against 0.828 / 0.875 / 0.838 (float
+//! models), at 0.4× the CPU time per 640×480 frame (docs/results.md, "The realtime profile").
+//!
 //! Overrides apply in this order: the mode's preset, then a `--params` JSON object merged over it
 //! (missing fields keep the mode's values), then `k` and `superpixels`. Sensor depth (a 16-bit
 //! millimetre PNG, [`sensor_depth`]) replaces the depth model. A model named explicitly is used
