@@ -468,13 +468,19 @@ mod tests {
                 "local folder",
                 "Hugging Face hub",
                 "built from PyPI wheels",
+                "realtime profile's semantic prior",
                 "segmenter from the semantic prior"
             ]
         );
         assert!(
-            r.steps[3].1[0].contains("no semantic prior installed"),
+            r.steps[3].1[0].contains("no deeplabv3_ade20k installed"),
             "{:?}",
             r.steps[3]
+        );
+        assert!(
+            r.steps[4].1[0].contains("no semantic prior installed"),
+            "{:?}",
+            r.steps[4]
         );
         assert!(
             r.steps[1].1[0].contains("not reachable"),
