@@ -29,8 +29,9 @@
 //! A [`Profile`] trades accuracy for speed before any override: `default` is the table above;
 //! `realtime` (the ROS 2 node's default, `--profile realtime`) takes the prior's 385×289 twin
 //! (`deeplabv3_ade20k_385x289`, derived by `models install`), one prior run and depth at long
-//! side 640 — hospital 0.8375 train / 0.862 val / 0.842 all against 0.828 / 0.875 / 0.838 (float
-//! models), at 0.4× the CPU time per 640×480 frame (docs/results.md, "The realtime profile").
+//! side 512 — hospital 0.836 train / 0.848 val / 0.839 all against 0.828 / 0.875 / 0.838 (float
+//! models), at 0.35× the CPU time per 640×480 frame, node p50 229–236 ms (docs/results.md, "The
+//! realtime profile").
 //!
 //! Overrides apply in this order: the mode's preset, then a `--params` JSON object merged over it
 //! (missing fields keep the mode's values), then `k` and `superpixels`. Sensor depth (a 16-bit
@@ -278,8 +279,15 @@ pub enum Profile {
 /// each; letterboxed, landscape 4:3 as a camera frame).
 pub const REALTIME_PRIOR_SIZE: (usize, usize) = (385, 289);
 
-/// Depth model input long side of the realtime profile (PyDNet++'s manifest says 768).
-pub const REALTIME_DEPTH_LONG_SIDE: u32 = 640;
+/// Backbone output stride of the realtime profile's prior twin: 8, as published. 16
+/// (`freespace_onnx::deeplab::OutputStride`: the last ten blocks on a quarter of the cells)
+/// takes the prior from 177 to 105 ms of CPU per frame, but the node's latency is set by depth
+/// and it scored 0.003 lower on hospital `train` (docs/results.md, "The realtime profile").
+pub const REALTIME_PRIOR_OUTPUT_STRIDE: usize = 8;
+
+/// Depth model input long side of the realtime profile (PyDNet++'s manifest says 768): 512, the
+/// largest that keeps the node under 300 ms p50 on 2 cores (640 gave 320–336 ms; docs/results.md).
+pub const REALTIME_DEPTH_LONG_SIDE: u32 = 512;
 
 /// Semantic priors the realtime profile has a smaller twin of (the DeepLab graph, which
 /// `freespace_onnx::deeplab::export_prior` can rewrite to another size).

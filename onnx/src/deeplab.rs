@@ -250,8 +250,21 @@ pub fn export_sized(
     width: usize,
     height: usize,
 ) -> Result<OnnxModel, DeeplabExportError> {
+    export_sized_at(original, cfg, host, (width, height), OutputStride::Eight)
+}
+
+/// [`export_sized`] with the backbone at output stride `os` (sides checked by
+/// [`OutputStride::check_side`]).
+pub fn export_sized_at(
+    original: &Path,
+    cfg: &DeeplabConfig,
+    host: &[(String, Vec<usize>, Vec<f32>)],
+    (width, height): (usize, usize),
+    os: OutputStride,
+) -> Result<OnnxModel, DeeplabExportError> {
     for size in [width, height] {
         deeplab::check_size(size).map_err(|e| DeeplabExportError::Size(e.to_string()))?;
+        os.check_side(size)?;
     }
     cfg.validate()
         .map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
@@ -284,6 +297,8 @@ pub fn export_sized(
             n.input[slot] = tname;
         }
     }
+    // The strides and dilations, while the node indices still hold.
+    set_output_stride(&mut m, &dg.nodes, os);
     // 2. The folded Mul/Add: their consumers read the convolution directly.
     let conv_out: HashMap<&str, String> = dg
         .nodes
@@ -388,7 +403,7 @@ pub fn export_sized(
     }
     m.prune();
     // 4. Size-dependent constants.
-    set_size(&mut m, width, height, OutputStride::Eight)?;
+    set_size(&mut m, width, height, os)?;
     Ok(m)
 }
 
@@ -656,13 +671,14 @@ pub fn export_prior(
     prior_dir: &Path,
     width: usize,
     height: usize,
+    os: OutputStride,
     file: &str,
 ) -> Result<(OnnxModel, Manifest), DeeplabExportError> {
     let base = open_base(prior_dir).map_err(|e| DeeplabExportError::Onnx(OnnxError::Invalid(e)))?;
     let prior = Manifest::load(prior_dir)
         .map_err(|e| DeeplabExportError::Weights(e.to_string()))?;
     let cfg = DeeplabConfig::new(base.free_classes.clone());
-    let m = export_sized(&base.onnx, &cfg, &base.tensors, width, height)?;
+    let m = export_sized_at(&base.onnx, &cfg, &base.tensors, (width, height), os)?;
     let folder = prior_dir
         .file_name()
         .and_then(|n| n.to_str())
@@ -672,7 +688,8 @@ pub fn export_prior(
         file: file.into(),
         name: None,
         description: format!(
-            "{folder} at {width}x{height} letterbox (same weights; the walkable classes {:?} grouped by log-sum-exp into [other, walkable] logits [1,2,{},{}], stride 4, align_corners)",
+            "{folder} at {width}x{height} letterbox, backbone output stride {} (same weights; the walkable classes {:?} grouped by log-sum-exp into [other, walkable] logits [1,2,{},{}], stride 4, align_corners)",
+            os.pixels(),
             base.free_classes,
             deeplab::logit_size(height),
             deeplab::logit_size(width)

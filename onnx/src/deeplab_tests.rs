@@ -421,7 +421,7 @@ fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
     imported.save(&prior_dir.join("model.onnx")).unwrap();
     presets::deeplab_prior().save(&prior_dir).unwrap();
     // (a) 513²: the same probability as the 151-class prior.
-    let (m, man) = export_prior(&prior_dir, 513, 513, "model.onnx").unwrap();
+    let (m, man) = export_prior(&prior_dir, 513, 513, OutputStride::Eight, "model.onnx").unwrap();
     let same = models.join("twin513");
     m.save(&same.join("model.onnx")).unwrap();
     man.save(&same).unwrap();
@@ -443,7 +443,7 @@ fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
     }
     // (b) 385 × 289 against candle.
     let (w, h) = (385usize, 289usize);
-    let (m, man) = export_prior(&prior_dir, w, h, "model.onnx").unwrap();
+    let (m, man) = export_prior(&prior_dir, w, h, OutputStride::Eight, "model.onnx").unwrap();
     assert_eq!(
         man.input.size,
         freespace_labeller::models::manifest::SizePolicy::Fixed { width: 385, height: 289 }
@@ -492,4 +492,16 @@ fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
     assert!(!walk.iter().any(|l| l.contains(&format!("{folder}_walkable"))), "{walk:?}");
     assert!(models.join("deeplabv3_ade20k_walkable").is_dir());
     assert!(!models.join(format!("{folder}_walkable")).exists());
+    // (d) The twin at output stride 16 (not the profile's default): same shapes, and its
+    // walkable decision agrees with stride 8's on ≥ 97 % of the scene's pixels.
+    let (m16, man16) = export_prior(&prior_dir, w, h, OutputStride::Sixteen, "model.onnx").unwrap();
+    assert!(man16.description.contains("output stride 16"), "{}", man16.description);
+    let d16 = models.join("twin16");
+    m16.save(&d16.join("model.onnx")).unwrap();
+    man16.save(&d16).unwrap();
+    let p16 = SemanticPriorModel::open(&d16, &sc).unwrap().predict(&scene.rgb).unwrap().probability;
+    let agree = pr.iter().zip(&p16).filter(|(a, b)| (**a > 0.5) == (**b > 0.5)).count() as f64 / pr.len() as f64;
+    eprintln!("twin at stride 16 vs 8: walkable decision agrees on {:.1} % of pixels", agree * 100.0);
+    assert!(agree >= 0.97, "{agree}");
+    assert!(export_prior(&prior_dir, 393, 289, OutputStride::Sixteen, "model.onnx").is_err());
 }

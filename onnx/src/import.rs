@@ -241,7 +241,15 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
 /// model file or manifest is newer. Returns a line per folder.
 pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportError> {
     use freespace_labeller::models::{manifest::manifest_path, Manifest, Role};
-    use freespace_labeller::policy::{realtime_prior_folder, REALTIME_PRIOR_SIZE, REALTIME_PRIOR_SOURCES};
+    use freespace_labeller::policy::{
+        realtime_prior_folder, REALTIME_PRIOR_OUTPUT_STRIDE, REALTIME_PRIOR_SIZE,
+        REALTIME_PRIOR_SOURCES,
+    };
+    let os = if REALTIME_PRIOR_OUTPUT_STRIDE == 16 {
+        crate::deeplab::OutputStride::Sixteen
+    } else {
+        crate::deeplab::OutputStride::Eight
+    };
     let mut lines = Vec::new();
     for src in REALTIME_PRIOR_SOURCES {
         let dir = models_dir.join(src);
@@ -254,7 +262,12 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
         let name = realtime_prior_folder(src);
         let out = models_dir.join(&name);
         let (file, src_file) = (out.join("model.onnx"), prior.model_file(&dir));
+        // A twin written at another output stride (the policy's constant changed) is stale.
+        let same_stride = Manifest::load(&out).is_ok_and(|m| {
+            m.description.contains(&format!("output stride {}", os.pixels()))
+        });
         if is_model_folder(&out)
+            && same_stride
             && as_new_as(&file, &src_file)
             && as_new_as(&manifest_path(&out), &manifest_path(&dir))
         {
@@ -266,7 +279,7 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
             folder: name.clone(),
             message,
         };
-        let (m, manifest) = crate::deeplab::export_prior(&dir, w, h, "model.onnx")
+        let (m, manifest) = crate::deeplab::export_prior(&dir, w, h, os, "model.onnx")
             .map_err(|e| derive(e.to_string()))?;
         std::fs::create_dir_all(&out).map_err(|e| derive(e.to_string()))?;
         let _ = std::fs::remove_file(&file);
@@ -276,7 +289,8 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
         })?;
         manifest.save(&out)?;
         lines.push(format!(
-            "  {name}: semantic prior = {src} at {w}x{h} (the realtime profile's; same weights)"
+            "  {name}: semantic prior = {src} at {w}x{h}, output stride {} (the realtime profile's; same weights)",
+            os.pixels()
         ));
     }
     Ok(lines)

@@ -99,7 +99,7 @@ pub struct Ros2Args {
     #[arg(long)]
     pub metrics_port: Option<u16>,
     /// Speed/accuracy profile of --method auto: realtime (the semantic prior at 385x289, no
-    /// flip, depth at long side 640) or default (as `freespace label`) [default: realtime].
+    /// flip, depth at long side 512) or default (as `freespace label`) [default: realtime].
     #[arg(long, value_parser = parse_profile)]
     pub profile: Option<Profile>,
     /// Pipeline mode: default (geometric), paper, tsutsui.

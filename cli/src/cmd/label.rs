@@ -83,7 +83,7 @@ pub struct LabelArgs {
     no_flip: bool,
     /// Speed/accuracy profile: `default` (the measured default), or `realtime` (the ROS 2
     /// node's default: the semantic prior at 385x289 from `models install`, no flip, depth at
-    /// long side 640; docs/results.md).
+    /// long side 512; docs/results.md).
     #[arg(long, default_value = "default", value_parser = parse_profile)]
     profile: Profile,
     /// Run the depth model and the semantic prior one after the other, each with every core
