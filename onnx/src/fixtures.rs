@@ -2,10 +2,13 @@
 //! are simple closed-form functions of the input, documented on each function, so tests can
 //! check the numbers ONNX Runtime produces.
 //!
-//! All use opset 13, float32, batch 1 and symbolic `H`/`W`.
+//! All use opset 13, float32, batch 1 and symbolic `H`/`W`. [`efficientnet_lite0`] is the
+//! exception: the real EfficientNet-Lite0 features graph with seeded random weights.
 
 use super::builder::{Attr, GraphBuilder};
 use super::{data_type::FLOAT, Dim, OnnxModel};
+use crate::efficientnet::{expected_keys, PthTensor, StateDict};
+use freespace_core::rng::Rng;
 
 fn nchw(c: i64) -> Vec<Dim> {
     vec![
@@ -247,3 +250,61 @@ pub fn write_segmenter_folder(dir: &std::path::Path) -> std::io::Result<()> {
     )
 }
 
+/// A state dict with every Lite0 key and shape, seeded random values of a sensible scale
+/// (He-like kernels, BatchNorm statistics near but not at the identity).
+pub fn efficientnet_lite0_state_dict(seed: u64) -> StateDict {
+    let mut rng = Rng::new(seed);
+    let mut sd = StateDict::new();
+    for e in expected_keys() {
+        let n: usize = e.shape.iter().product();
+        if e.int64 {
+            sd.insert(e.name, PthTensor::i64(&[], vec![rng.below(1000) as i64]));
+            continue;
+        }
+        let leaf = e.name.rsplit('.').next().unwrap_or("");
+        let is_bn = e.name.contains("._bn") || e.name.starts_with("_bn");
+        let data: Vec<f32> = if is_bn {
+            let (lo, hi) = match leaf {
+                "weight" => (0.5, 1.5),
+                "bias" => (-0.3, 0.3),
+                "running_mean" => (-0.2, 0.2),
+                _ => (0.5, 2.0),
+            };
+            (0..n).map(|_| rng.range_f32(lo, hi)).collect()
+        } else if e.name == "_fc.bias" {
+            (0..n).map(|_| rng.range_f32(-0.1, 0.1)).collect()
+        } else {
+            let fan_in: usize = e.shape[1..].iter().product();
+            let gain = if e.name.contains("_project_conv") {
+                1.0
+            } else {
+                2.0
+            };
+            let std = (gain / fan_in as f32).sqrt();
+            (0..n).map(|_| rng.normal() * std).collect()
+        };
+        sd.insert(e.name, PthTensor::f32(&e.shape, data));
+    }
+    sd
+}
+
+/// The EfficientNet-Lite0 features graph ([`crate::efficientnet::build_from_state_dict`]) of
+/// [`efficientnet_lite0_state_dict`]: the real architecture and I/O with random weights, for
+/// tests that must run without the PyPI model.
+pub fn efficientnet_lite0(seed: u64) -> Result<OnnxModel, crate::efficientnet::WeightsError> {
+    crate::efficientnet::build_from_state_dict(&efficientnet_lite0_state_dict(seed)).map(|(m, _)| m)
+}
+
+/// Writes an `efficientnet_lite0` features folder (`model.onnx` of [`efficientnet_lite0`] and
+/// the preset manifest) in `dir`.
+pub fn write_efficientnet_lite0_folder(dir: &std::path::Path, seed: u64) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    efficientnet_lite0(seed)
+        .map_err(|e| std::io::Error::other(e.to_string()))?
+        .save(&dir.join("model.onnx"))
+        .map_err(|e| std::io::Error::other(e.to_string()))?;
+    let mut m = freespace_labeller::models::manifest::presets::efficientnet_lite0();
+    m.file = "model.onnx".into();
+    m.save(dir).map_err(|e| std::io::Error::other(e.to_string()))?;
+    Ok(())
+}

@@ -337,6 +337,20 @@ pub fn depthwise(
     d: usize,
 ) -> candle_core::Result<Tensor> {
     let k = w.dim(3)?;
+    depthwise_padded(x, w, b, s, d, d * (k - 1) / 2)
+}
+
+/// [`depthwise`] with an explicit symmetric zero padding `pad` (0 for an input already padded,
+/// e.g. TensorFlow "SAME"'s asymmetric padding of stride-2 convolutions).
+pub fn depthwise_padded(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    s: usize,
+    d: usize,
+    pad: usize,
+) -> candle_core::Result<Tensor> {
+    let k = w.dim(3)?;
     let (_, c, _, _) = x.dims4()?;
     if w.dims() != [c, 1, k, k] || b.dims() != [c] {
         candle_core::bail!(
@@ -345,12 +359,7 @@ pub fn depthwise(
             b.dims()
         );
     }
-    let op = DwConv {
-        s,
-        d,
-        pad: d * (k - 1) / 2,
-        k,
-    };
+    let op = DwConv { s, d, pad, k };
     x.contiguous()?
         .apply_op3(&w.contiguous()?, &b.contiguous()?, op)
 }
@@ -604,7 +613,7 @@ fn conv(x: &Tensor, c: &ConvSpec, p: &Params, trained: bool) -> Result<Tensor, T
 
 /// `min(max(x, 0), 6)` (the graph's `Clip(0, 6)`), a custom op whose backward is one masked
 /// pass (candle's `clamp` differentiates through `maximum` and `minimum`, several passes).
-fn relu6(x: &Tensor) -> candle_core::Result<Tensor> {
+pub(crate) fn relu6(x: &Tensor) -> candle_core::Result<Tensor> {
     x.contiguous()?.apply_op1(Relu6)
 }
 

@@ -6,6 +6,8 @@
 //! - [`segformer`]: the MiT encoder and all-MLP decoder, Hugging Face parameter names.
 //! - [`deeplab`]: DeepLabV3-MobileNetV2 (ADE20K weights read from ONNX by the onnx crate), its
 //!   walkable-ground 2-class head.
+//! - [`efficientnet`]: EfficientNet-Lite0 (weights read from the `efficientnet_lite0` features
+//!   graph by the onnx crate) with the frozen-head arch's MLP head, fine-tuned from a block on.
 //! - [`data`]: image/mask pairing and validation, augmentation.
 //! - [`trainer`]: SGD with momentum, cross-entropy, validation IoU, checkpoints, resume.
 
@@ -13,6 +15,7 @@ pub use candle_core;
 
 pub mod data;
 pub mod deeplab;
+pub mod efficientnet;
 pub mod head;
 pub mod ops;
 pub mod params;

@@ -28,6 +28,7 @@
 //! Runtime would fuse them anyway; folding makes the file smaller and independent of that).
 //! ReLU6 is one `Clip(0, 6)`, which ONNX Runtime fuses into the convolution.
 
+pub mod finetune;
 pub mod pth;
 
 #[cfg(test)]

@@ -6,42 +6,8 @@ use super::pth::{write_legacy, StorageOrder};
 use super::*;
 use freespace_labeller::runtime::available_or_skip;
 
-/// A state dict with every Lite0 key and shape, seeded random values of a sensible scale
-/// (He-like kernels, BatchNorm statistics near but not at the identity).
 fn random_state_dict(seed: u64) -> StateDict {
-    let mut rng = Rng::new(seed);
-    let mut sd = StateDict::new();
-    for e in expected_keys() {
-        let n: usize = e.shape.iter().product();
-        if e.int64 {
-            sd.insert(e.name, PthTensor::i64(&[], vec![rng.below(1000) as i64]));
-            continue;
-        }
-        let leaf = e.name.rsplit('.').next().unwrap_or("");
-        let is_bn = e.name.contains("._bn") || e.name.starts_with("_bn");
-        let data: Vec<f32> = if is_bn {
-            let (lo, hi) = match leaf {
-                "weight" => (0.5, 1.5),
-                "bias" => (-0.3, 0.3),
-                "running_mean" => (-0.2, 0.2),
-                _ => (0.5, 2.0),
-            };
-            (0..n).map(|_| rng.range_f32(lo, hi)).collect()
-        } else if e.name == "_fc.bias" {
-            (0..n).map(|_| rng.range_f32(-0.1, 0.1)).collect()
-        } else {
-            let fan_in: usize = e.shape[1..].iter().product();
-            let gain = if e.name.contains("_project_conv") {
-                1.0
-            } else {
-                2.0
-            };
-            let std = (gain / fan_in as f32).sqrt();
-            (0..n).map(|_| rng.normal() * std).collect()
-        };
-        sd.insert(e.name, PthTensor::f32(&e.shape, data));
-    }
-    sd
+    crate::fixtures::efficientnet_lite0_state_dict(seed)
 }
 
 /// A feature map in f64, channel-major.
