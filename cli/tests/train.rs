@@ -514,3 +514,157 @@ fn frozen_head_exports_at_another_input_shape_and_refuses_what_cannot_be_exporte
     let p = seg.predict(&photo).expect("predict");
     assert_eq!((p.width, p.height), (160, 120));
 }
+
+fn effnet_args<'a>(
+    models: &'a str,
+    images: &'a str,
+    masks: &'a str,
+    out: &'a str,
+    size: &'a str,
+) -> Vec<&'a str> {
+    vec![
+        "train",
+        "--arch",
+        "efficientnet-lite0",
+        "--models",
+        models,
+        "--images",
+        images,
+        "--masks",
+        masks,
+        "--out",
+        out,
+        "--size",
+        size,
+    ]
+}
+
+/// `--arch efficientnet-lite0` refuses a size that is not a multiple of 32, a block past the
+/// last and a missing or foreign features folder, each in one line and before any photo is
+/// read (the photo folders do not exist).
+#[test]
+fn efficientnet_bad_size_bad_block_and_bad_features_are_refused_before_any_photo_is_read() {
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    let (m, nope, out) = (
+        s(&models),
+        s(&t.path().join("nope")),
+        s(&t.path().join("out/model.onnx")),
+    );
+    // Without a backtrace (a test run may set RUST_BACKTRACE), the error is the whole stderr.
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_freespace"))
+            .args(args)
+            .env_remove("RUST_BACKTRACE")
+            .env_remove("RUST_LIB_BACKTRACE")
+            .output()
+            .expect("run freespace")
+    };
+    let one_line = |o: &Output| {
+        let e = String::from_utf8_lossy(&o.stderr).trim().to_string();
+        assert!(!o.status.success(), "{e}");
+        assert_eq!(e.lines().count(), 1, "{e}");
+        e
+    };
+    let e = one_line(&run(&effnet_args(&m, &nope, &nope, &out, "300")));
+    assert!(e.contains("multiple of 32") && e.contains("got 300"), "{e}");
+    let mut a = effnet_args(&m, &nope, &nope, &out, "224");
+    a.extend(["--train-from-block", "17"]);
+    let e = one_line(&run(&a));
+    assert!(e.contains("--train-from-block 17"), "{e}");
+    let e = one_line(&run(&effnet_args(&m, &nope, &nope, &out, "224")));
+    assert!(e.contains("features model") && e.contains("efficientnet_lite0"), "{e}");
+    // A cnn_map features folder with another network.
+    features_folder(
+        &models.join("efficientnet_lite0"),
+        SizePolicy::MultipleOf {
+            multiple: 32,
+            long_side: 640,
+        },
+    );
+    let e = one_line(&run(&effnet_args(&m, &nope, &nope, &out, "224")));
+    assert!(e.contains("feat_s32"), "{e}");
+}
+
+/// On the generated EfficientNet-Lite0 graph (the real architecture, random weights): a
+/// one-epoch fine-tune at 64² on procedural scenes, resumed to two epochs, exports a
+/// letterboxing segmenter folder that `--predict` runs; the same seed gives the same model.
+#[test]
+fn efficientnet_fine_tunes_resumes_exports_and_predicts() {
+    if !freespace_labeller::runtime::available_or_skip(
+        "efficientnet_fine_tunes_resumes_exports_and_predicts",
+    ) {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    fixtures::write_efficientnet_lite0_folder(&models.join("efficientnet_lite0"), 7)
+        .expect("features folder");
+    scenes(t.path(), 3);
+    let (m, images, masks) = (
+        s(&models),
+        s(&t.path().join("images")),
+        s(&t.path().join("masks")),
+    );
+    let out = s(&t.path().join("out/model.onnx"));
+    let pred = s(&t.path().join("pred"));
+    let common = [
+        "--epochs",
+        "2",
+        "--batch",
+        "2",
+        "--views",
+        "2",
+        "--train-from-block",
+        "11",
+        "--head-dim",
+        "32",
+        "--lr",
+        "0.01",
+        "--threads",
+        "1",
+        "--seed",
+        "4",
+    ];
+    let mut a = effnet_args(&m, &images, &masks, &out, "64");
+    a.extend(common);
+    a.extend(["--stop-after", "1"]);
+    let o = freespace(&a);
+    let e = text(&o);
+    assert!(
+        o.status.success() && e.contains("epoch   1:") && e.contains("blocks 11+"),
+        "{e}"
+    );
+    let mut b = effnet_args(&m, &images, &masks, &out, "64");
+    b.extend(common);
+    b.extend(["--resume", "--predict", &images, "--predict-out", &pred]);
+    let o = freespace(&b);
+    let e = text(&o);
+    assert!(
+        o.status.success() && e.contains("epoch   2") && !e.contains("epoch   1:"),
+        "{e}"
+    );
+    let man = Manifest::load(&t.path().join("out")).expect("manifest");
+    assert_eq!(man.input.fit, Fit::Letterbox);
+    assert_eq!(
+        man.input.size,
+        SizePolicy::Fixed {
+            width: 64,
+            height: 64
+        }
+    );
+    for i in 0..3 {
+        let p = image::open(t.path().join(format!("pred/s{i}.png")))
+            .expect("prediction")
+            .to_luma8();
+        assert_eq!((p.width(), p.height()), (160, 120));
+    }
+    // Two epochs in one go with the same seed: the same weights, so the same exported model.
+    let out2 = s(&t.path().join("out2/model.onnx"));
+    let mut c = effnet_args(&m, &images, &masks, &out2, "64");
+    c.extend(common);
+    let o = freespace(&c);
+    assert!(o.status.success(), "{}", text(&o));
+    let read = |p: &str| std::fs::read(p).expect("model");
+    assert!(read(&out) == read(&out2), "same seed, different models");
+}

@@ -32,6 +32,11 @@ pub enum Arch {
     /// letterboxed, `--size` 8k + 1 (321, 513).
     #[value(name = "deeplabv3-ade")]
     DeeplabV3Ade,
+    /// EfficientNet-Lite0 (`--features`, its ImageNet weights) fine-tuned from
+    /// `--train-from-block` on, with the frozen-head MLP head on feat_s8/s16/s32; the frozen
+    /// stem and blocks run once per cached view (`--views`); `--size` a multiple of 32.
+    #[value(name = "efficientnet-lite0")]
+    EfficientnetLite0,
 }
 
 /// `--fit`.
@@ -146,7 +151,7 @@ pub struct TrainArgs {
     /// Skip training: export (and predict) from the checkpoint folder's best.safetensors.
     #[arg(long)]
     pub(crate) export_only: bool,
-    /// frozen-head: the features model folder (in --models).
+    /// frozen-head, efficientnet-lite0: the features model folder (in --models).
     #[arg(long, default_value = "efficientnet_lite0")]
     pub(crate) features: String,
     #[command(flatten)]
@@ -155,15 +160,16 @@ pub struct TrainArgs {
     /// fine-tuning.
     #[arg(long, default_value = "deeplabv3_ade20k")]
     pub(crate) base: String,
-    /// deeplabv3-ade: first trainable backbone block (0–17; earlier blocks are frozen, no
-    /// backward through them).
-    #[arg(long, default_value_t = freespace_train::deeplab::DEFAULT_TRAIN_FROM)]
-    pub(crate) train_from_block: usize,
-    /// frozen-head: cached views per training image (1 plain, 1 flipped, the rest
-    /// scale-crop + colour jitter + random flip).
+    /// deeplabv3-ade, efficientnet-lite0: first trainable backbone block (earlier blocks and
+    /// the stem are frozen, no backward through them). deeplabv3-ade: 0–17, default 7;
+    /// efficientnet-lite0: 0–16 (16 = head only), default 8 (the last three stages).
+    #[arg(long)]
+    pub(crate) train_from_block: Option<usize>,
+    /// frozen-head, efficientnet-lite0: cached views per training image (1 plain, 1 flipped,
+    /// the rest scale-crop + colour jitter + random flip).
     #[arg(long, default_value_t = 4)]
     pub(crate) views: usize,
-    /// frozen-head: decoder channels.
+    /// frozen-head, efficientnet-lite0: decoder channels.
     #[arg(long, default_value_t = 256)]
     pub(crate) head_dim: usize,
     /// frozen-head: the exported model's fixed input `WIDTHxHEIGHT` (default: the --size
@@ -245,7 +251,7 @@ impl TrainArgs {
             export_only: false,
             features: "efficientnet_lite0".into(),
             base: "deeplabv3_ade20k".into(),
-            train_from_block: freespace_train::deeplab::DEFAULT_TRAIN_FROM,
+            train_from_block: None,
             models: ModelsDir::default(),
             views: 4,
             head_dim: 256,
@@ -299,6 +305,24 @@ pub fn run(a: TrainArgs) -> Result<()> {
     } else if a.export_size.is_some() || a.output_stride != 8 {
         bail!("--export-size and --output-stride apply to --arch frozen-head");
     }
+    let effnet_base = if a.arch == Arch::EfficientnetLite0 {
+        freespace_train::efficientnet::check_size(a.size)
+            .map_err(|e| anyhow::anyhow!("--size: {e}"))?;
+        effnet_config(&a).validate()?;
+        if a.init.is_some() {
+            bail!("--init is for segformer-b0; --arch efficientnet-lite0 starts from --features");
+        }
+        // The features model is read (and its graph checked) before any photo is.
+        Some(
+            freespace_onnx::efficientnet::finetune::open_base(
+                &a.models.dir().join(&a.features),
+                a.size,
+            )
+            .map_err(anyhow::Error::msg)?,
+        )
+    } else {
+        None
+    };
     if a.batch == 0 || a.epochs == 0 {
         bail!("--batch and --epochs must be at least 1");
     }
@@ -364,6 +388,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     }
     if let Some(base) = &deeplab_base {
         return run_deeplab(&a, base, &train, &val, &out_dir, &ckpt);
+    }
+    if let Some(base) = &effnet_base {
+        return run_effnet(&a, base, &train, &val, &out_dir, &ckpt);
     }
 
     let cfg = if a.ade_head {
@@ -578,7 +605,9 @@ fn run_deeplab(
     use freespace_train::deeplab::{DeeplabConfig, DeeplabTask};
     let cfg = DeeplabConfig {
         free_classes: base.free_classes.clone(),
-        train_from_block: a.train_from_block,
+        train_from_block: a
+            .train_from_block
+            .unwrap_or(freespace_train::deeplab::DEFAULT_TRAIN_FROM),
     };
     let p = cfg.load(&base.tensors)?;
     eprintln!(
@@ -586,7 +615,7 @@ fn run_deeplab(
         base.onnx.display(),
         p.count_trainable(),
         p.iter().map(|(_, v)| v.elem_count()).sum::<usize>(),
-        a.train_from_block,
+        cfg.train_from_block,
         cfg.free_classes
     );
     if !a.export_only {
@@ -603,6 +632,80 @@ fn run_deeplab(
         .context("loading the best checkpoint")?;
     let manifest =
         freespace_onnx::deeplab::export_folder(base, &cfg, &p.to_host()?, a.size, &a.out)?;
+    println!("wrote {} and {}", a.out.display(), manifest.display());
+    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
+        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
+    }
+    Ok(())
+}
+
+/// The `--arch efficientnet-lite0` settings of the arguments.
+fn effnet_config(a: &TrainArgs) -> freespace_train::efficientnet::EffnetConfig {
+    freespace_train::efficientnet::EffnetConfig {
+        train_from_block: a
+            .train_from_block
+            .unwrap_or(freespace_train::efficientnet::DEFAULT_TRAIN_FROM),
+        head_dim: a.head_dim,
+    }
+}
+
+/// `--arch efficientnet-lite0`: fine-tunes EfficientNet-Lite0 from the features folder's
+/// weights with the MLP head, and exports it by rewriting that graph
+/// (`freespace_onnx::efficientnet::finetune`).
+fn run_effnet(
+    a: &TrainArgs,
+    base: &freespace_onnx::efficientnet::finetune::EffnetBase,
+    train: &[data::Sample],
+    val: &[data::Sample],
+    out_dir: &Path,
+    ckpt: &Path,
+) -> Result<()> {
+    use freespace_train::efficientnet::{EffnetTask, ViewConfig};
+    let cfg = effnet_config(a);
+    let p = cfg.load(&base.tensors, a.seed)?;
+    eprintln!(
+        "EfficientNet-Lite0 from {}: {} of {} parameters trainable (blocks {}+ and the head; batch norm folded, frozen)",
+        base.onnx.display(),
+        p.count_trainable(),
+        p.iter().map(|(_, v)| v.elem_count()).sum::<usize>(),
+        cfg.train_from_block,
+    );
+    if !a.export_only {
+        let t = std::time::Instant::now();
+        let vc = ViewConfig {
+            size: a.size,
+            views: a.views,
+            fit: a.fit.into(),
+            seed: a.seed,
+        };
+        let task = EffnetTask::prepare(&cfg, &p, train, val, vc)?;
+        let n = task.train.iter().map(Vec::len).sum::<usize>() + task.val.len();
+        let frozen = match cfg.train_from_block {
+            0 => "nothing frozen".to_string(),
+            1 => "frozen: the stem and block 0".to_string(),
+            b => format!("frozen: the stem and blocks 0–{}", b - 1),
+        };
+        eprintln!(
+            "cached {n} views ({frozen}) in {:.1} s",
+            t.elapsed().as_secs_f64()
+        );
+        run_training(
+            &task,
+            &p,
+            &train_config(a, ckpt, "efficientnet-lite0"),
+            a.resume,
+        )?;
+    }
+    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
+        .context("loading the best checkpoint")?;
+    let manifest = freespace_onnx::efficientnet::finetune::export_folder(
+        base,
+        &p.to_host()?,
+        a.size,
+        a.fit.into(),
+        cfg.train_from_block,
+        &a.out,
+    )?;
     println!("wrote {} and {}", a.out.display(), manifest.display());
     if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
         predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
