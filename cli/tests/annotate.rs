@@ -5,7 +5,10 @@
 //! its ros2msg schema), its masks must equal `freespace label`'s on the same frames byte for
 //! byte, each output must carry its image's header and log time, and every input topic must be
 //! there message for message (ROS 2: the same bytes; ROS 1: rosbags' own ROS 1 → CDR
-//! conversion). Skipped with a `SKIP` line when rosbags cannot be imported.
+//! conversion). Each frame's `/freespace/grid` decodes as `nav_msgs/OccupancyGrid` with the
+//! image's header, and `--camera-info-topic` is read: the camera's own `CameraInfo` (equal to
+//! the default field of view) leaves every output unchanged, one with half the focal length
+//! changes the grids. Skipped with a `SKIP` line when rosbags cannot be imported.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -15,7 +18,10 @@ use serde_json::{json, Value};
 
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../logs/fixtures/annotate_logs.py");
 const IMAGE: &str = "/camera/color/image_raw";
-const INPUT_TOPICS: [&str; 8] = [IMAGE, "/camera/depth/image_raw", "/scan", "/joint_states", "/odom", "/tf", "/rosout", "/heartbeat"];
+const CAMERA_INFO: &str = "/camera/color/camera_info";
+const WIDE_CAMERA_INFO: &str = "/camera/wide/camera_info";
+const INPUT_TOPICS: [&str; 10] =
+    [IMAGE, CAMERA_INFO, WIDE_CAMERA_INFO, "/camera/depth/image_raw", "/scan", "/joint_states", "/odom", "/tf", "/rosout", "/heartbeat"];
 
 fn freespace(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_freespace")).args(args).env("RUST_BACKTRACE", "0").output().expect("run freespace")
@@ -68,8 +74,12 @@ fn logs(tmp: &Path) -> Option<(PathBuf, PathBuf)> {
         image::RgbImage::from_raw(w as u32, h as u32, scene.rgb.as_raw().to_vec()).unwrap().save(png_dir.join(format!("frame{i}.png"))).unwrap();
         frames.push(json!({"file": raw, "width": w, "height": h, "sec": 1_700_000_000 + i, "nanosec": 125_000_000 + i, "frame_id": format!("camera_{i}")}));
     }
+    // The camera's CameraInfo: the labeller's default field of view at this size (so the
+    // outputs must equal those without it), in ROS's pixel-centre convention.
+    let f_px = freespace_core::image::Intrinsics::default_for(w, h).fx_px as f64;
+    let camera_info = json!({"f_px": f_px, "width": w, "height": h});
     let plan = tmp.join("plan.json");
-    std::fs::write(&plan, serde_json::to_vec(&json!({ "frames": frames })).unwrap()).unwrap();
+    std::fs::write(&plan, serde_json::to_vec(&json!({ "frames": frames, "camera_info": camera_info })).unwrap()).unwrap();
     let dir = tmp.join("logs");
     if !python(&["write", plan.to_str().unwrap(), dir.to_str().unwrap()]) {
         return None;
@@ -88,8 +98,9 @@ fn label_masks(tmp: &Path, models: &Path) -> Vec<Vec<u8>> {
 /// `require_free`: the masks must be neither empty nor full (with depth and a semantic prior
 /// installed; the degraded RGB-only labeller of an install without them finds no free space on
 /// these small rendered frames, and the byte-for-byte comparison is then the check).
-fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_free: bool) {
-    let rb = tmp.join(format!("readback-{}", log.extension().unwrap().to_string_lossy()));
+/// Returns the read-back result (`grids` holds each grid's cells digest).
+fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_free: bool) -> Value {
+    let rb = tmp.join(format!("readback-{}", annotated.file_stem().unwrap().to_string_lossy()));
     assert!(python(&["read", log.to_str().unwrap(), annotated.to_str().unwrap(), rb.to_str().unwrap()]));
     let r: Value = serde_json::from_slice(&std::fs::read(rb.join("result.json")).unwrap()).unwrap();
     let name = log.display();
@@ -100,7 +111,12 @@ fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_fre
         assert_eq!(c["output"], c["input"], "{name}: {t} {c}");
         assert_eq!(c["identical"], c["input"], "{name}: {t} differs from the input: {c}");
     }
-    for (t, ty) in [("/freespace/mask", "sensor_msgs/msg/Image"), ("/freespace/probability", "sensor_msgs/msg/Image"), ("/freespace/label_info", "vision_msgs/msg/LabelInfo")] {
+    for (t, ty) in [
+        ("/freespace/mask", "sensor_msgs/msg/Image"),
+        ("/freespace/probability", "sensor_msgs/msg/Image"),
+        ("/freespace/label_info", "vision_msgs/msg/LabelInfo"),
+        ("/freespace/grid", "nav_msgs/msg/OccupancyGrid"),
+    ] {
         assert_eq!(r["topics"][t]["type"], ty, "{name}: {}", r["topics"]);
     }
     assert_eq!(r["topics"]["/rosout"]["type"], if log.extension().unwrap() == "bag" { "rosgraph_msgs/msg/Log" } else { "rcl_interfaces/msg/Log" });
@@ -129,6 +145,31 @@ fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_fre
     assert_eq!(info[0]["class_map"], json!([[0, "not_free"], [1, "free"]]));
     assert_eq!(info[0]["threshold"].as_f64(), Some(0.5));
     assert_eq!(info[0]["log_time"], images[0]["log_time"]);
+    // Grids: one per frame, the image's header and log time, the node's default geometry
+    // (0.05 m cells, 5 m ahead × 4 m across), only free / occupied / unknown cells.
+    let grids = r["grids"].as_array().unwrap();
+    assert_eq!(grids.len(), 3, "{name}");
+    for (i, (g, img)) in grids.iter().zip(images).enumerate() {
+        for k in ["sec", "nanosec", "frame_id", "log_time"] {
+            assert_eq!(g[k], img[k], "{name} frame {i}: grid {k}");
+        }
+        assert!((g["resolution"].as_f64().unwrap() - 0.05).abs() < 1e-6, "{name}: {g}");
+        let (gw, gh) = (g["width"].as_u64().unwrap(), g["height"].as_u64().unwrap());
+        assert_eq!((gw, gh), (100, 80), "{name} frame {i}: a {gw}x{gh} grid is not 5 m x 4 m at 0.05 m");
+        assert_eq!(g["cells"].as_u64(), Some(gw * gh), "{name} frame {i}");
+        let (free, occ, unk) = (g["free"].as_u64().unwrap(), g["occupied"].as_u64().unwrap(), g["unknown"].as_u64().unwrap());
+        assert_eq!(free + occ + unk, gw * gh, "{name} frame {i}: values other than 0, 100, -1");
+        assert!(unk < gw * gh, "{name} frame {i}: nothing of the floor seen");
+        if require_free {
+            assert!(free > 0, "{name} frame {i}: free pixels but no free cell");
+        }
+    }
+    r
+}
+
+/// The grids' cell digests of a read-back result.
+fn grid_digests(r: &Value) -> Vec<String> {
+    r["grids"].as_array().unwrap().iter().map(|g| g["digest"].as_str().unwrap().to_string()).collect()
 }
 
 #[test]
@@ -142,13 +183,34 @@ fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
     if !missing.is_empty() {
         eprintln!("NOTE annotated_logs_read_back_with_rosbags_and_match_freespace_label: no depth or semantic prior in {}: masks compared byte for byte, not checked for free space", models.display());
     }
-    for (log, jobs) in [(&bag, "2"), (&mcap, "1")] {
-        let out = tmp.path().join(format!("annotated-{}.mcap", log.extension().unwrap().to_string_lossy()));
-        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", models.to_str().unwrap(), "--jobs", jobs]);
-        assert!(o.status.success(), "freespace annotate {}: {}", log.display(), text(&o));
-        assert!(text(&o).contains("3 frames annotated of 3"), "{}", text(&o));
-        check(log, &out, &want, tmp.path(), missing.is_empty());
-    }
+    let annotate = |log: &Path, jobs: &str, camera_info: Option<&str>| {
+        let tag = format!("{}-{}", log.extension().unwrap().to_string_lossy(), camera_info.map_or("none", |c| c.split('/').nth(2).unwrap_or("x")));
+        let out = tmp.path().join(format!("annotated-{tag}.mcap"));
+        let mut args = vec!["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", models.to_str().unwrap(), "--jobs", jobs];
+        if let Some(c) = camera_info {
+            args.extend(["--camera-info-topic", c]);
+        }
+        let o = freespace(&args);
+        let t = text(&o);
+        assert!(o.status.success(), "freespace annotate {}: {t}", log.display());
+        assert!(t.contains("3 frames annotated of 3") && t.contains("3 occupancy grids written, 0 frames without a grid"), "{t}");
+        if let Some(c) = camera_info {
+            assert!(t.contains(&format!("{c}: 3 camera info messages, 0 frames labelled with the default field of view")), "{t}");
+        }
+        out
+    };
+    // The ROS 1 bag with the camera's CameraInfo (= the default field of view), the MCAP without.
+    let with_info = check(&bag, &annotate(&bag, "2", Some(CAMERA_INFO)), &want, tmp.path(), missing.is_empty());
+    let without = check(&mcap, &annotate(&mcap, "1", None), &want, tmp.path(), missing.is_empty());
+    assert_eq!(grid_digests(&with_info), grid_digests(&without), "the camera's own CameraInfo changed the grids");
+    // Half the focal length: another floor footprint, so other grids (the intrinsics are used).
+    let wide = annotate(&mcap, "1", Some(WIDE_CAMERA_INFO));
+    let rb = tmp.path().join("readback-wide");
+    assert!(python(&["read", mcap.to_str().unwrap(), wide.to_str().unwrap(), rb.to_str().unwrap()]));
+    let r: Value = serde_json::from_slice(&std::fs::read(rb.join("result.json")).unwrap()).unwrap();
+    let (a, b) = (grid_digests(&without), grid_digests(&r));
+    assert_eq!(b.len(), 3);
+    assert!(a.iter().zip(&b).all(|(x, y)| x != y), "a CameraInfo with half the focal length left a grid unchanged");
 }
 
 #[test]
@@ -172,6 +234,18 @@ fn a_missing_or_ambiguous_image_topic_is_a_one_line_error() {
         let err = String::from_utf8_lossy(&o.stderr).into_owned();
         assert_eq!(err.trim().lines().count(), 1, "{err}");
         assert!(err.contains(IMAGE) && err.contains("/camera/depth/image_raw") && err.contains("--image-topic"), "{err}");
+        assert!(!out.exists(), "an output was written for a failed run");
+        // A camera-info topic that is not a CameraInfo topic, a grid that cannot be made.
+        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--camera-info-topic", "/scan"]);
+        assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains("\"/scan\"") && err.contains(CAMERA_INFO) && err.contains("--camera-info-topic"), "{err}");
+        let o = freespace(&["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--grid-resolution", "0"]);
+        assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(err.contains("grid"), "{err}");
         assert!(!out.exists(), "an output was written for a failed run");
     }
 }

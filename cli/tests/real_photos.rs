@@ -70,6 +70,22 @@ fn hospital(test: &str, models: &[&str]) -> Option<PathBuf> {
     freespace_labeller::runtime::available_or_skip(test).then_some(data)
 }
 
+/// `freespace label` on the hospital photos with `extra` flags, scored by `freespace eval`:
+/// (mean IoU on all 65, on `val`).
+fn label_and_score(data: &Path, extra: &[&str]) -> (f64, f64) {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let out = tmp.path().join("masks");
+    let s = |p: &Path| p.display().to_string();
+    let (images, masks, out_s) = (s(&data.join("images")), s(&data.join("masks")), s(&out));
+    let mut args = vec!["label", &images, "--out", &out_s, "--jobs", "2"];
+    args.extend_from_slice(extra);
+    run(&args);
+    let all = mean_iou(&run(&["eval", "--pred", &out_s, "--gt", &masks]));
+    let val_list = s(&data.join("val.txt"));
+    let val = mean_iou(&run(&["eval", "--pred", &out_s, "--gt", &masks, "--list", &val_list]));
+    (all, val)
+}
+
 #[test]
 fn hospital_default_mode_reaches_the_target() {
     let Some(data) = hospital(
@@ -78,21 +94,7 @@ fn hospital_default_mode_reaches_the_target() {
     ) else {
         return;
     };
-    let tmp = tempfile::tempdir().expect("tmp");
-    let out = tmp.path().join("masks");
-    let (images, masks) = (data.join("images"), data.join("masks"));
-    let s = |p: &Path| p.display().to_string();
-    run(&["label", &s(&images), "--out", &s(&out), "--jobs", "2"]);
-    let all = mean_iou(&run(&["eval", "--pred", &s(&out), "--gt", &s(&masks)]));
-    let val = mean_iou(&run(&[
-        "eval",
-        "--pred",
-        &s(&out),
-        "--gt",
-        &s(&masks),
-        "--list",
-        &s(&data.join("val.txt")),
-    ]));
+    let (all, val) = label_and_score(&data, &[]);
     println!("hospital default mode: all 65 mean IoU {all:.3}, val {val:.3}");
     assert!(all >= 0.83, "all 65: mean IoU {all:.3} < 0.83");
     assert!(val >= 0.85, "val: mean IoU {val:.3} < 0.85");
@@ -109,21 +111,7 @@ fn hospital_realtime_profile_reaches_the_target() {
     ) else {
         return;
     };
-    let tmp = tempfile::tempdir().expect("tmp");
-    let out = tmp.path().join("masks");
-    let (images, masks) = (data.join("images"), data.join("masks"));
-    let s = |p: &Path| p.display().to_string();
-    run(&["label", &s(&images), "--out", &s(&out), "--jobs", "2", "--profile", "realtime"]);
-    let all = mean_iou(&run(&["eval", "--pred", &s(&out), "--gt", &s(&masks)]));
-    let val = mean_iou(&run(&[
-        "eval",
-        "--pred",
-        &s(&out),
-        "--gt",
-        &s(&masks),
-        "--list",
-        &s(&data.join("val.txt")),
-    ]));
+    let (all, val) = label_and_score(&data, &["--profile", "realtime"]);
     println!("hospital realtime profile: all 65 mean IoU {all:.3}, val {val:.3}");
     assert!(all >= 0.83, "all 65: mean IoU {all:.3} < 0.83");
     assert!(val >= 0.84, "val: mean IoU {val:.3} < 0.84");

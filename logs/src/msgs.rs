@@ -251,6 +251,8 @@ pub enum MsgKind {
     Image,
     /// `sensor_msgs/CompressedImage`
     CompressedImage,
+    /// `sensor_msgs/CameraInfo`
+    CameraInfo,
 }
 
 impl MsgKind {
@@ -263,6 +265,7 @@ impl MsgKind {
             "sensor_msgs/LaserScan" => Some(MsgKind::LaserScan),
             "sensor_msgs/Image" => Some(MsgKind::Image),
             "sensor_msgs/CompressedImage" => Some(MsgKind::CompressedImage),
+            "sensor_msgs/CameraInfo" => Some(MsgKind::CameraInfo),
             _ => None,
         }
     }
@@ -437,6 +440,39 @@ pub fn image(data: &[u8], enc: Encoding) -> DecodeResult<RawImage<'_>> {
     })
 }
 
+/// Decoded `sensor_msgs/CameraInfo`: the calibrated size and the intrinsic matrix (the
+/// distortion, rectification and projection fields are read and checked, not kept).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraInfo {
+    /// Header stamp, ns.
+    pub stamp: i64,
+    /// Calibrated image rows (0: uncalibrated).
+    pub height: u32,
+    /// Calibrated image columns (0: uncalibrated).
+    pub width: u32,
+    /// Intrinsics, row-major 3×3 `[fx 0 cx; 0 fy cy; 0 0 1]` (ROS 1 `K`, ROS 2 `k`).
+    pub k: [f64; 9],
+}
+
+/// Decodes a `sensor_msgs/CameraInfo` (ROS 1 and ROS 2 share the layout: header, height,
+/// width, distortion_model, D[], K[9], R[9], P[12], binning_x, binning_y, roi).
+pub fn camera_info(data: &[u8], enc: Encoding) -> DecodeResult<CameraInfo> {
+    let mut c = Cursor::new(data, enc)?;
+    let stamp = c.header()?;
+    let height = c.u32()?;
+    let width = c.u32()?;
+    let _distortion_model = c.string()?;
+    let _d = c.f64_seq()?;
+    let mut k = [0.0; 9];
+    for v in &mut k {
+        *v = c.f64()?;
+    }
+    c.skip_f64(9 + 12)?;
+    let _binning = (c.u32()?, c.u32()?);
+    let _roi = (c.u32()?, c.u32()?, c.u32()?, c.u32()?, c.u8()?);
+    Ok(CameraInfo { stamp, height, width, k })
+}
+
 /// Decoded `sensor_msgs/CompressedImage`, payload borrowed.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CompressedImage<'a> {
@@ -602,6 +638,40 @@ mod tests {
         let js = joint_state(&b, Encoding::Cdr).unwrap();
         assert_eq!(js.stamp, 1_000_000_002);
         assert_eq!(js.velocity, vec![2.5]);
+    }
+
+    #[test]
+    fn camera_info_reads_k_after_the_distortion() {
+        // CDR: header (sec 1, nanosec 2, frame "c\0"), 240, 320, "plumb_bob", D = [0.1; 5],
+        // K, R, P, binning 0 0, roi 0 0 0 0 false.
+        let mut b = cdr_le();
+        b.extend(1i32.to_le_bytes());
+        b.extend(2u32.to_le_bytes());
+        b.extend(2u32.to_le_bytes());
+        b.extend(b"c\0");
+        b.extend([0, 0]); // pad to 4 (payload offset 14 -> 16)
+        b.extend(240u32.to_le_bytes());
+        b.extend(320u32.to_le_bytes());
+        b.extend(10u32.to_le_bytes());
+        b.extend(b"plumb_bob\0");
+        b.extend([0, 0]); // offset 38 -> 40
+        b.extend(5u32.to_le_bytes());
+        b.extend([0; 4]); // offset 44 -> 48: float64 alignment
+        for _ in 0..5 {
+            b.extend(0.1f64.to_le_bytes());
+        }
+        let k: [f64; 9] = [250.0, 0.0, 159.5, 0.0, 251.0, 119.5, 0.0, 0.0, 1.0];
+        for v in k.iter().chain(&[0.0f64; 21]) {
+            b.extend(v.to_le_bytes());
+        }
+        for _ in 0..6 {
+            b.extend(0u32.to_le_bytes());
+        }
+        b.push(0);
+        let info = camera_info(&b, Encoding::Cdr).unwrap();
+        assert_eq!((info.stamp, info.height, info.width, info.k), (1_000_000_002, 240, 320, k));
+        assert!(camera_info(&b[..b.len() - 2], Encoding::Cdr).is_err(), "truncated roi");
+        assert_eq!(MsgKind::from_type("sensor_msgs/msg/CameraInfo"), Some(MsgKind::CameraInfo));
     }
 
     #[test]

@@ -1,8 +1,8 @@
 //! `freespace annotate`: runs the node's per-frame processing ([`crate::process`]) over recorded
 //! logs (ROS 1 bags, ROS 2 MCAP / rosbag2 folders, read by `freespace-logs`) and writes one ROS 2
 //! MCAP with the original topics plus the node's outputs (`/freespace/mask`, `/probability`,
-//! `/label_info`, optional `/overlay`), each output stamped with its input image's header and
-//! logged at the image's log time, so Foxglove shows the masks over the drive.
+//! `/label_info`, `/grid`, optional `/overlay`), each output stamped with its input image's
+//! header and logged at the image's log time, so Foxglove shows the masks over the drive.
 //!
 //! Every frame is labelled (no latest-frame dropping: this is offline), by `jobs` workers with
 //! their own models; outputs are written in input order right after their image. Memory is
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::sync::mpsc;
 use std::time::Instant;
 
-use freespace_core::image::{DepthMap, RgbImage};
+use freespace_core::image::{DepthMap, Intrinsics, RgbImage};
 use freespace_logs::mcap_out::{ChannelId, McapOut, TopicCopier};
 use freespace_logs::msgs::{self, Encoding, MsgKind};
 use freespace_logs::source::{self, ConnectionSchema, Format, TopicInfo, Visitor};
@@ -24,7 +24,7 @@ use serde_bytes::ByteBuf;
 
 use crate::convert::{self, InputError};
 use crate::msg::{self, CompressedImage, Header, Image, Time};
-use crate::node::{NodeConfig, THRESHOLD};
+use crate::node::{check_params, grid_for, NodeConfig, THRESHOLD};
 use crate::params::Params;
 use crate::process::{output_images, Engine};
 
@@ -38,8 +38,9 @@ pub struct AnnotateConfig {
     /// Camera topic; `None`: the log's only `Image`/`CompressedImage` topic (an error when
     /// there are several).
     pub image_topic: Option<String>,
-    /// The node's parameters: method, models, pipeline, `depth_topic`, `sync_tolerance_ms`,
-    /// `overlay`, `max_pixels`, `namespace` (output names), `workers` (= `--jobs`).
+    /// The node's parameters: method, models, pipeline, `depth_topic`, `camera_info_topic`,
+    /// `sync_tolerance_ms`, `overlay`, `grid` and its geometry (`grid_*`, `camera_height`,
+    /// `camera_pitch`), `max_pixels`, `namespace` (output names), `workers` (= `--jobs`).
     pub params: Params,
 }
 
@@ -99,6 +100,19 @@ pub enum AnnotateError {
         /// Its image topics.
         images: String,
     },
+    /// The camera-info topic is not a `sensor_msgs/CameraInfo` topic of a log.
+    #[error("{path}: camera info topic {topic:?} is not a sensor_msgs/CameraInfo topic of the log; its CameraInfo topics: {found}. Fix: pass --camera-info-topic with one of them, or leave it out (the default field of view is then used)")]
+    CameraInfoTopic {
+        /// The log.
+        path: PathBuf,
+        /// The topic asked for.
+        topic: String,
+        /// Its `CameraInfo` topics.
+        found: String,
+    },
+    /// A parameter is out of range (the node's checks).
+    #[error("{0}")]
+    Params(String),
     /// The output would overwrite an input.
     #[error("--out {0} is one of the input logs")]
     OutIsInput(PathBuf),
@@ -137,6 +151,15 @@ pub struct AnnotateReport {
     pub unpaired: u64,
     /// Frames whose labelling failed.
     pub failed: u64,
+    /// Occupancy grids written (one per annotated frame with `grid` on).
+    pub grids: u64,
+    /// Annotated frames without a grid (the projection failed; the mask is still written).
+    pub grid_failed: u64,
+    /// `CameraInfo` messages read on the camera-info topic.
+    pub camera_info: u64,
+    /// Frames labelled with the default field of view although a camera-info topic was given:
+    /// no usable `CameraInfo` had been read yet, or it was for another aspect ratio.
+    pub default_intrinsics: u64,
     /// The first rejection or failure, for the log.
     pub first_problem: Option<String>,
     /// Messages copied from the inputs.
@@ -186,8 +209,9 @@ fn is_image(t: &TopicInfo) -> bool {
     matches!(MsgKind::from_type(&t.msg_type), Some(MsgKind::Image | MsgKind::CompressedImage))
 }
 
-/// The image topic of a log (see [`AnnotateConfig::image_topic`]); the depth topic is checked.
-fn resolve(path: &Path, topics: &[TopicInfo], want: Option<&str>, depth: Option<&str>, broken: Option<&LogError>) -> Result<String, AnnotateError> {
+/// The image topic of a log (see [`AnnotateConfig::image_topic`]); the depth and camera-info
+/// topics are checked.
+fn resolve(path: &Path, topics: &[TopicInfo], want: Option<&str>, depth: Option<&str>, camera_info: Option<&str>, broken: Option<&LogError>) -> Result<String, AnnotateError> {
     let images: Vec<TopicInfo> = topics.iter().filter(|t| is_image(t)).cloned().collect();
     // A log without index that broke early may list fewer topics than it holds: say so.
     let describe = |t: &[TopicInfo]| match broken {
@@ -197,6 +221,12 @@ fn resolve(path: &Path, topics: &[TopicInfo], want: Option<&str>, depth: Option<
     if let Some(d) = depth {
         if !topics.iter().any(|t| t.topic == d && MsgKind::from_type(&t.msg_type) == Some(MsgKind::Image)) {
             return Err(AnnotateError::DepthTopic { path: path.into(), topic: d.into(), images: describe(&images) });
+        }
+    }
+    if let Some(c) = camera_info {
+        let infos: Vec<TopicInfo> = topics.iter().filter(|t| MsgKind::from_type(&t.msg_type) == Some(MsgKind::CameraInfo)).cloned().collect();
+        if !infos.iter().any(|t| t.topic == c) {
+            return Err(AnnotateError::CameraInfoTopic { path: path.into(), topic: c.into(), found: describe(&infos) });
         }
     }
     match want {
@@ -225,15 +255,24 @@ struct Job {
     header: Header,
     rgb: RgbImage,
     depth: Option<DepthMap>,
+    /// Intrinsics from the camera-info topic at this frame's size.
+    camera: Option<Intrinsics>,
 }
 
-/// A worker's answer: the encoded outputs (mask, probability, overlay) or why it failed.
-type Done = (u64, Result<Vec<(Out, Vec<u8>)>, String>);
+/// The encoded outputs of a labelled frame (mask, probability, grid, overlay) and, when the
+/// grid could not be made, why.
+struct Encoded {
+    outs: Vec<(Out, Vec<u8>)>,
+    grid_error: Option<String>,
+}
+
+/// A worker's answer: the encoded outputs or why labelling failed.
+type Done = (u64, Result<Encoded, String>);
 
 /// What became of a frame.
 enum Outcome {
     /// Labelled: its encoded outputs.
-    Written(Vec<(Out, Vec<u8>)>),
+    Written(Encoded),
     /// Not labelled (no depth match, depth of another size): nothing to write, counted elsewhere.
     Nothing,
     /// Labelling failed.
@@ -244,6 +283,7 @@ enum Outcome {
 enum Out {
     Mask,
     Probability,
+    Grid,
     Overlay,
 }
 
@@ -276,6 +316,17 @@ pub mod schemas {
         format!("std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n{SEP}{HEADER}{SEP}{TIME}")
     }
 
+    /// `nav_msgs/msg/OccupancyGrid`.
+    pub fn occupancy_grid() -> String {
+        format!(
+            "std_msgs/Header header\nnav_msgs/MapMetaData info\nint8[] data\n{SEP}{HEADER}{SEP}{TIME}{SEP}\
+             MSG: nav_msgs/MapMetaData\nbuiltin_interfaces/Time map_load_time\nfloat32 resolution\nuint32 width\nuint32 height\ngeometry_msgs/Pose origin\n{SEP}\
+             MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n{SEP}\
+             MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n{SEP}\
+             MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w\n"
+        )
+    }
+
     /// `vision_msgs/msg/LabelInfo`.
     pub fn label_info() -> String {
         format!(
@@ -288,6 +339,7 @@ struct Channels {
     mask: ChannelId,
     probability: ChannelId,
     label_info: ChannelId,
+    grid: Option<ChannelId>,
     overlay: Option<ChannelId>,
 }
 
@@ -300,6 +352,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
     let started = Instant::now();
     let paths = source::expand_paths(&cfg.logs)?;
     let p = &cfg.params;
+    check_params(p).map_err(|e| AnnotateError::Params(format!("{e:#}")))?;
     // Topics first: a wrong flag fails before the models load.
     let mut plans = Vec::new();
     for path in &paths {
@@ -307,7 +360,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
             return Err(AnnotateError::OutIsInput(cfg.out.clone()));
         }
         let listing = source::list_topics(path)?;
-        let image = resolve(path, &listing.topics, cfg.image_topic.as_deref(), p.depth_topic.as_deref(), listing.error.as_ref())?;
+        let image = resolve(path, &listing.topics, cfg.image_topic.as_deref(), p.depth_topic.as_deref(), p.camera_info_topic.as_deref(), listing.error.as_ref())?;
         plans.push((path.clone(), image));
     }
     let names = NodeConfig { params: p.clone(), remaps: Vec::new(), domain_id: 0, networks: Vec::new() }.topics();
@@ -345,14 +398,23 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                     };
                     let Ok(job) = job else { return };
                     // Labelling and encoding both inside: a panic costs one frame, not the worker.
-                    let res = catch_unwind(AssertUnwindSafe(|| -> Result<Vec<(Out, Vec<u8>)>, String> {
-                        let l = engine.run(&job.rgb, job.depth.as_ref(), None).map_err(|e| format!("{e:#}"))?;
+                    let res = catch_unwind(AssertUnwindSafe(|| -> Result<Encoded, String> {
+                        let l = engine.run(&job.rgb, job.depth.as_ref(), job.camera.as_ref()).map_err(|e| format!("{e:#}"))?;
                         let imgs = output_images(&job.header, &l.mask, l.probability.as_deref(), overlay.then_some(&job.rgb));
-                        let mut v = vec![(Out::Mask, to_cdr(&imgs.mask)?), (Out::Probability, to_cdr(&imgs.probability)?)];
-                        if let Some(o) = &imgs.overlay {
-                            v.push((Out::Overlay, to_cdr(o)?));
+                        let mut outs = vec![(Out::Mask, to_cdr(&imgs.mask)?), (Out::Probability, to_cdr(&imgs.probability)?)];
+                        let mut grid_error = None;
+                        if params.grid {
+                            // As the node: a frame without a grid still has its mask.
+                            match catch_unwind(AssertUnwindSafe(|| grid_for(&params, &l.mask, l.labelled.as_ref(), job.camera.as_ref()))) {
+                                Ok(Ok(g)) => outs.push((Out::Grid, to_cdr(&convert::grid_msg(&job.header, &g))?)),
+                                Ok(Err(e)) => grid_error = Some(format!("{e:#}")),
+                                Err(_) => grid_error = Some("the grid projection panicked".into()),
+                            }
                         }
-                        Ok(v)
+                        if let Some(o) = &imgs.overlay {
+                            outs.push((Out::Overlay, to_cdr(o)?));
+                        }
+                        Ok(Encoded { outs, grid_error })
                     }));
                     let out = res.unwrap_or_else(|_| Err("the pipeline panicked".into()));
                     if done_tx.send((job.seq, out)).is_err() {
@@ -386,8 +448,12 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
         mask: out.channel(&names.mask, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?,
         probability: out.channel(&names.probability, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?,
         label_info: out.channel(&names.label_info, "vision_msgs/msg/LabelInfo", "ros2msg", schemas::label_info().as_bytes(), "cdr", &empty)?,
+        grid: None,
         overlay: None,
     };
+    if p.grid {
+        channels.grid = Some(out.channel(&names.grid, "nav_msgs/msg/OccupancyGrid", "ros2msg", schemas::occupancy_grid().as_bytes(), "cdr", &empty)?);
+    }
     if p.overlay {
         channels.overlay = Some(out.channel(&names.overlay, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?);
     }
@@ -407,6 +473,8 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
         params: p.clone(),
         image_topic: String::new(),
         depth_topic: p.depth_topic.clone(),
+        camera_info_topic: p.camera_info_topic.clone(),
+        camera_info: None,
         depths: VecDeque::new(),
         waiting: VecDeque::new(),
         failure: None,
@@ -466,10 +534,13 @@ struct Annotator<'a> {
     params: Params,
     image_topic: String,
     depth_topic: Option<String>,
+    camera_info_topic: Option<String>,
+    /// The newest usable `CameraInfo` of the current log.
+    camera_info: Option<msg::CameraInfo>,
     /// Recent depth frames: stamp (ns), depth.
     depths: VecDeque<(i64, DepthMap)>,
-    /// Frames waiting for depth: seq, stamp, header, rgb.
-    waiting: VecDeque<(u64, i64, Header, RgbImage)>,
+    /// Frames waiting for depth: seq, stamp, header, rgb, intrinsics.
+    waiting: VecDeque<(u64, i64, Header, RgbImage, Option<Intrinsics>)>,
     /// An output error met inside the visitor.
     failure: Option<AnnotateError>,
     file_index: usize,
@@ -488,6 +559,7 @@ impl Annotator<'_> {
         self.conns.clear();
         self.copier.next_file();
         self.depths.clear();
+        self.camera_info = None;
     }
 
     fn problem(&mut self, what: String) {
@@ -543,19 +615,28 @@ impl Annotator<'_> {
                     self.queue.pop_front();
                     match r {
                         Outcome::Nothing => {}
-                        Outcome::Written(outs) => {
-                            for (kind, data) in outs {
+                        Outcome::Written(enc) => {
+                            for (kind, data) in enc.outs {
                                 let c = match kind {
                                     Out::Mask => self.channels.mask,
                                     Out::Probability => self.channels.probability,
+                                    Out::Grid => match self.channels.grid {
+                                        Some(c) => c,
+                                        None => continue,
+                                    },
                                     Out::Overlay => match self.channels.overlay {
                                         Some(c) => c,
                                         None => continue,
                                     },
                                 };
                                 self.out.write(c, t, t, &data)?;
+                                self.report.grids += matches!(kind, Out::Grid) as u64;
                             }
                             self.report.annotated += 1;
+                            if let Some(e) = enc.grid_error {
+                                self.report.grid_failed += 1;
+                                self.problem(format!("no grid for a frame of {}: {e}", self.path.display()));
+                            }
                         }
                         Outcome::Failed(e) => {
                             self.report.failed += 1;
@@ -569,11 +650,11 @@ impl Annotator<'_> {
     }
 
     /// Hands a frame to the workers (blocks while `2 × jobs` are waiting).
-    fn submit(&mut self, seq: u64, header: Header, rgb: RgbImage, depth: Option<DepthMap>) -> Result<(), AnnotateError> {
+    fn submit(&mut self, seq: u64, header: Header, rgb: RgbImage, depth: Option<DepthMap>, camera: Option<Intrinsics>) -> Result<(), AnnotateError> {
         let Some(tx) = &self.job_tx else {
             return Err(AnnotateError::Engine("the labelling workers stopped".into()));
         };
-        tx.send(Job { seq, header, rgb, depth }).map_err(|_| AnnotateError::Engine("the labelling workers stopped".into()))?;
+        tx.send(Job { seq, header, rgb, depth, camera }).map_err(|_| AnnotateError::Engine("the labelling workers stopped".into()))?;
         self.in_flight += 1;
         Ok(())
     }
@@ -589,9 +670,9 @@ impl Annotator<'_> {
     }
 
     fn decide_oldest_waiting(&mut self) -> Result<(), AnnotateError> {
-        let Some((seq, stamp, header, rgb)) = self.waiting.pop_front() else { return Ok(()) };
+        let Some((seq, stamp, header, rgb, camera)) = self.waiting.pop_front() else { return Ok(()) };
         match self.nearest_depth(stamp).cloned() {
-            Some(d) if (d.width(), d.height()) == (rgb.width(), rgb.height()) => self.submit(seq, header, rgb, Some(d)),
+            Some(d) if (d.width(), d.height()) == (rgb.width(), rgb.height()) => self.submit(seq, header, rgb, Some(d), camera),
             Some(d) => {
                 let e = InputError::DepthSize { dw: d.width(), dh: d.height(), iw: rgb.width(), ih: rgb.height() };
                 self.reject(&e, &header.stamp);
@@ -670,12 +751,52 @@ impl Annotator<'_> {
         let seq = self.next_seq;
         self.next_seq += 1;
         self.queue.push_back(Slot::Frame(seq, log_time));
+        // The newest camera info read before the frame, at the frame's size (as the node).
+        let camera = self.camera_info.as_ref().and_then(|i| convert::camera_info_intrinsics(i, rgb.width(), rgb.height()));
+        if self.camera_info_topic.is_some() && camera.is_none() {
+            self.report.default_intrinsics += 1;
+        }
         if self.depth_topic.is_some() {
             let stamp = header.stamp.nanos();
-            self.waiting.push_back((seq, stamp, header, rgb));
+            self.waiting.push_back((seq, stamp, header, rgb, camera));
             self.pair_ready()
         } else {
-            self.submit(seq, header, rgb, None)
+            self.submit(seq, header, rgb, None, camera)
+        }
+    }
+
+    /// A message on the camera-info topic: kept when its intrinsics are usable, else counted
+    /// (and the default field of view is used until a usable one comes).
+    fn camera_info(&mut self, enc: Encoding, data: &[u8]) {
+        self.report.camera_info += 1;
+        let (h, m) = match msgs::header_fields(data, enc).and_then(|h| msgs::camera_info(data, enc).map(|m| (h, m))) {
+            Ok(x) => x,
+            Err(e) => {
+                *self.report.rejected.entry("bad_camera_info".into()).or_default() += 1;
+                self.problem(format!("{}: a camera info message does not decode: {e}", self.path.display()));
+                return;
+            }
+        };
+        let info = msg::CameraInfo {
+            header: Header { stamp: Time { sec: h.sec as i32, nanosec: h.nanosec }, frame_id: h.frame_id },
+            height: m.height,
+            width: m.width,
+            k: m.k,
+            ..Default::default()
+        };
+        let (w, hgt) = (info.width as usize, info.height as usize);
+        if convert::camera_info_intrinsics(&info, w.max(1), hgt.max(1)).is_none() {
+            *self.report.rejected.entry("bad_camera_info".into()).or_default() += 1;
+            self.problem(format!(
+                "{}: camera info {}.{:09} has no usable intrinsics (k = {:?}, {w}x{hgt}); the default field of view is used",
+                self.path.display(),
+                info.header.stamp.sec,
+                info.header.stamp.nanosec,
+                info.k
+            ));
+            self.camera_info = None;
+        } else {
+            self.camera_info = Some(info);
         }
     }
 
@@ -723,6 +844,8 @@ impl Annotator<'_> {
             } else if self.depth_topic.as_deref() == Some(topic.as_str()) && kind == Some(MsgKind::Image) {
                 self.depth(enc, data);
                 self.pair_ready()?;
+            } else if self.camera_info_topic.as_deref() == Some(topic.as_str()) && kind == Some(MsgKind::CameraInfo) {
+                self.camera_info(enc, data);
             }
         }
         self.drain()
@@ -780,19 +903,23 @@ mod tests {
     fn image_topic_resolution() {
         let p = Path::new("drive.mcap");
         let one = [t("/cam/image_raw", "sensor_msgs/msg/Image"), t("/scan", "sensor_msgs/msg/LaserScan")];
-        assert_eq!(resolve(p, &one, None, None, None).unwrap(), "/cam/image_raw");
+        assert_eq!(resolve(p, &one, None, None, None, None).unwrap(), "/cam/image_raw");
         let two = [t("/cam/image_raw", "sensor_msgs/msg/Image"), t("/depth", "sensor_msgs/msg/Image"), t("/scan", "sensor_msgs/msg/LaserScan")];
-        let e = resolve(p, &two, None, None, None).unwrap_err().to_string();
+        let e = resolve(p, &two, None, None, None, None).unwrap_err().to_string();
         assert!(e.contains("/cam/image_raw") && e.contains("/depth") && e.contains("--image-topic"), "{e}");
         // The depth topic is not a candidate.
-        assert_eq!(resolve(p, &two, None, Some("/depth"), None).unwrap(), "/cam/image_raw");
-        let e = resolve(p, &two, Some("/nope"), None, None).unwrap_err().to_string();
+        assert_eq!(resolve(p, &two, None, Some("/depth"), None, None).unwrap(), "/cam/image_raw");
+        let e = resolve(p, &two, Some("/nope"), None, None, None).unwrap_err().to_string();
         assert!(e.starts_with("drive.mcap: image topic \"/nope\"") && e.contains("/scan") && !e.contains('\n'), "{e}");
-        let e = resolve(p, &two, Some("/scan"), None, None).unwrap_err().to_string();
+        let e = resolve(p, &two, Some("/scan"), None, None, None).unwrap_err().to_string();
         assert!(e.contains("LaserScan"), "{e}");
-        let e = resolve(p, &two, None, Some("/scan"), None).unwrap_err().to_string();
+        let e = resolve(p, &two, None, Some("/scan"), None, None).unwrap_err().to_string();
         assert!(e.contains("depth topic"), "{e}");
-        assert!(matches!(resolve(p, &one[1..], None, None, None), Err(AnnotateError::NoImageTopic { .. })));
+        assert!(matches!(resolve(p, &one[1..], None, None, None, None), Err(AnnotateError::NoImageTopic { .. })));
+        let info = [t("/cam/image_raw", "sensor_msgs/msg/Image"), t("/cam/camera_info", "sensor_msgs/msg/CameraInfo")];
+        assert_eq!(resolve(p, &info, None, None, Some("/cam/camera_info"), None).unwrap(), "/cam/image_raw");
+        let e = resolve(p, &info, None, None, Some("/cam/image_raw"), None).unwrap_err().to_string();
+        assert!(e.contains("camera info topic \"/cam/image_raw\"") && e.contains("/cam/camera_info (sensor_msgs/msg/CameraInfo)") && e.contains("--camera-info-topic"), "{e}");
     }
 
     #[test]
@@ -800,6 +927,10 @@ mod tests {
         let s = schemas::label_info();
         for dep in ["MSG: std_msgs/Header", "MSG: builtin_interfaces/Time", "MSG: vision_msgs/VisionClass"] {
             assert!(s.contains(dep), "{s}");
+        }
+        let g = schemas::occupancy_grid();
+        for dep in ["MSG: nav_msgs/MapMetaData", "MSG: geometry_msgs/Pose", "MSG: geometry_msgs/Point", "MSG: geometry_msgs/Quaternion"] {
+            assert!(g.contains(dep), "{g}");
         }
         // CDR of a Time-stamped header: encapsulation, sec, nanosec, string length with NUL.
         let h = Header { stamp: Time { sec: 3, nanosec: 4 }, frame_id: "ab".into() };

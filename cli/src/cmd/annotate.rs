@@ -21,7 +21,7 @@ pub struct AnnotateArgs {
     #[arg(required = true)]
     logs: Vec<PathBuf>,
     /// Output MCAP (ROS 2, CDR): the input topics plus /freespace/mask, /freespace/probability,
-    /// /freespace/label_info (and /freespace/overlay with --overlay).
+    /// /freespace/label_info, /freespace/grid (and /freespace/overlay with --overlay).
     #[arg(long)]
     out: PathBuf,
     /// Camera topic (sensor_msgs/Image or CompressedImage); required when a log has several.
@@ -32,6 +32,30 @@ pub struct AnnotateArgs {
     /// (counted), as the node does.
     #[arg(long)]
     depth_topic: Option<String>,
+    /// sensor_msgs/CameraInfo topic of the camera: the newest message before each frame gives
+    /// its intrinsics (labelling and grid), as the node does; otherwise the default field of
+    /// view.
+    #[arg(long)]
+    camera_info_topic: Option<String>,
+    /// Write /freespace/grid (nav_msgs/OccupancyGrid on the ground plane, as the node's ~/grid).
+    #[arg(long, default_value_t = true, action = clap::ArgAction::Set, value_name = "true|false")]
+    grid: bool,
+    /// Grid cell side, metres [default: 0.05].
+    #[arg(long)]
+    grid_resolution: Option<f32>,
+    /// Grid extent ahead of the camera, metres [default: 5].
+    #[arg(long)]
+    grid_length: Option<f32>,
+    /// Grid extent across, centred on the optical axis, metres [default: 4].
+    #[arg(long)]
+    grid_width: Option<f32>,
+    /// Camera height above the floor, metres: scales monocular depth's plane, and is the floor
+    /// when no plane was fitted [default: 0.6].
+    #[arg(long)]
+    camera_height: Option<f32>,
+    /// Downward camera pitch, degrees, used when no plane was fitted [default: 0].
+    #[arg(long)]
+    camera_pitch: Option<f32>,
     /// Largest image/depth stamp difference for a pair, ms.
     #[arg(long, default_value_t = 50.0)]
     sync_tolerance_ms: f64,
@@ -101,8 +125,16 @@ impl AnnotateArgs {
         if self.jobs == 0 {
             anyhow::bail!("--jobs must be at least 1");
         }
+        let d = Params::default();
         let params = Params {
             depth_topic: self.depth_topic.clone(),
+            camera_info_topic: self.camera_info_topic.clone(),
+            grid: self.grid,
+            grid_resolution: self.grid_resolution.unwrap_or(d.grid_resolution),
+            grid_length: self.grid_length.unwrap_or(d.grid_length),
+            grid_width: self.grid_width.unwrap_or(d.grid_width),
+            camera_height: self.camera_height.unwrap_or(d.camera_height),
+            camera_pitch: self.camera_pitch.unwrap_or(d.camera_pitch),
             sync_tolerance_ms: self.sync_tolerance_ms,
             namespace: self.namespace.clone(),
             method: self.method,
@@ -160,6 +192,12 @@ pub fn run(a: AnnotateArgs) -> Result<bool> {
         report.written,
         cfg.out.display()
     );
+    if cfg.params.grid {
+        println!("{} occupancy grids written, {} frames without a grid", report.grids, report.grid_failed);
+    }
+    if let Some(t) = &cfg.params.camera_info_topic {
+        println!("{t}: {} camera info messages, {} frames labelled with the default field of view", report.camera_info, report.default_intrinsics);
+    }
     for (topic, why) in &report.skipped_topics {
         eprintln!("note: {topic} not copied: {why}");
     }
