@@ -1,6 +1,6 @@
 //! ROS 1 → CDR transcoding ([`freespace_logs::ros1cdr`]) against the independent `rosbags`
-//! library: a bag written by rosbags (`fixtures/annotate_logs.py write`: Image, LaserScan,
-//! JointState, Odometry, tf2_msgs/TFMessage, rosgraph_msgs/Log with constants, std_msgs/Empty)
+//! library: a bag written by rosbags (`fixtures/annotate_logs.py write`: Image, CameraInfo
+//! (fixed-size arrays, a nested RegionOfInterest), LaserScan, JointState, Odometry, tf2_msgs/TFMessage, rosgraph_msgs/Log with constants, std_msgs/Empty)
 //! is transcoded message by message from each connection's own `message_definition`, and every
 //! result must equal rosbags' `ros1_to_cdr` byte for byte. Skipped with a `SKIP` line when
 //! rosbags cannot be imported.
@@ -91,7 +91,11 @@ fn ros1_messages_transcode_to_the_cdr_rosbags_writes() {
     let plan = tmp.path().join("plan.json");
     std::fs::write(
         &plan,
-        serde_json::to_vec(&serde_json::json!({ "frames": frames })).unwrap(),
+        serde_json::to_vec(&serde_json::json!({
+            "frames": frames,
+            "camera_info": {"f_px": 20.0, "width": 32, "height": 24}
+        }))
+        .unwrap(),
     )
     .unwrap();
     let dir = tmp.path().join("logs");
@@ -127,6 +131,7 @@ fn ros1_messages_transcode_to_the_cdr_rosbags_writes() {
     }
     for topic in [
         "/camera/color/image_raw",
+        "/camera/color/camera_info",
         "/scan",
         "/joint_states",
         "/odom",
