@@ -654,8 +654,10 @@ impl Annotator<'_> {
         let Some(tx) = &self.job_tx else {
             return Err(AnnotateError::Engine("the labelling workers stopped".into()));
         };
+        let default_fov = self.camera_info_topic.is_some() && camera.is_none();
         tx.send(Job { seq, header, rgb, depth, camera }).map_err(|_| AnnotateError::Engine("the labelling workers stopped".into()))?;
         self.in_flight += 1;
+        self.report.default_intrinsics += default_fov as u64;
         Ok(())
     }
 
@@ -753,9 +755,6 @@ impl Annotator<'_> {
         self.queue.push_back(Slot::Frame(seq, log_time));
         // The newest camera info read before the frame, at the frame's size (as the node).
         let camera = self.camera_info.as_ref().and_then(|i| convert::camera_info_intrinsics(i, rgb.width(), rgb.height()));
-        if self.camera_info_topic.is_some() && camera.is_none() {
-            self.report.default_intrinsics += 1;
-        }
         if self.depth_topic.is_some() {
             let stamp = header.stamp.nanos();
             self.waiting.push_back((seq, stamp, header, rgb, camera));
