@@ -1,7 +1,8 @@
 //! `freespace label` (the binary, on a temporary folder) and `POST /segment` (the binary's
 //! server, over TCP) give byte-identical masks, with the same models, for every mode — default,
-//! paper, Tsutsui — with and without sensor depth (a 16-bit millimetre PNG from
-//! `freespace_core::scene`), and reject the same inputs with the same message.
+//! paper, Tsutsui — and for the realtime profile (`--profile realtime` / `profile=realtime`),
+//! with and without sensor depth (a 16-bit millimetre PNG from `freespace_core::scene`), and
+//! reject the same inputs with the same message.
 //!
 //! Two models directories:
 //! - an empty one (RGB-only / sensor depth only): always runs;
@@ -139,21 +140,27 @@ fn gray(bytes: &[u8]) -> (u32, u32, Vec<u8>) {
     (img.width(), img.height(), img.into_raw())
 }
 
-/// Runs every mode in `modes` with and without sensor depth through both front ends; returns
-/// one line per disagreement (empty: all identical).
-fn compare(models: &Path, modes: &[(&str, &str)]) -> Vec<String> {
+/// Runs every mode in `modes` with and without sensor depth through both front ends, with
+/// `profile` when given; returns one line per disagreement (empty: all identical).
+fn compare(models: &Path, modes: &[(&str, &str)], profile: Option<&str>) -> Vec<String> {
     let fx = Fixture::new();
     let server = serve(models);
     let mut bad = Vec::new();
     for &(cli_mode, http_mode) in modes {
         for sensor in [false, true] {
-            let tag = format!("mode {cli_mode}{}", if sensor { " + sensor depth" } else { "" });
-            let out = fx.dir.path().join(format!("out-{cli_mode}-{sensor}"));
+            let profile_tag = profile.map(|p| format!(", profile {p}")).unwrap_or_default();
+            let tag = format!("mode {cli_mode}{profile_tag}{}", if sensor { " + sensor depth" } else { "" });
+            let out = fx.dir.path().join(format!("out-{cli_mode}-{}-{sensor}", profile.unwrap_or("none")));
             let images = fx.dir.path().join("images");
             let depth_dir = fx.dir.path().join("depth");
             let mut args = vec!["label", images.to_str().unwrap_or(""), "--out", out.to_str().unwrap_or(""), "--mode", cli_mode];
             if sensor {
                 args.extend(["--depth-dir", depth_dir.to_str().unwrap_or("")]);
+            }
+            let mut fields = vec![("mode", http_mode), ("include_depth", "false")];
+            if let Some(p) = profile {
+                args.extend(["--profile", p]);
+                fields.push(("profile", p));
             }
             let o = freespace(&args, models);
             assert!(o.status.success(), "{tag}: freespace label failed:\n{}", text(&o));
@@ -165,7 +172,7 @@ fn compare(models: &Path, modes: &[(&str, &str)]) -> Vec<String> {
                 if sensor {
                     files.push(("depth", &depth));
                 }
-                let (status, j) = segment(server.addr, &files, &[("mode", http_mode), ("include_depth", "false")]);
+                let (status, j) = segment(server.addr, &files, &fields);
                 assert_eq!(status, 200, "{tag} {stem}: {j}");
                 let b64 = j["mask_png"].as_str().expect("mask_png");
                 let http = gray(&base64::engine::general_purpose::STANDARD.decode(b64).expect("base64"));
@@ -195,7 +202,8 @@ fn compare(models: &Path, modes: &[(&str, &str)]) -> Vec<String> {
 #[test]
 fn label_and_segment_agree_without_models() {
     let models = tempfile::tempdir().expect("tmp");
-    let bad = compare(models.path(), &MODES);
+    let mut bad = compare(models.path(), &MODES, None);
+    bad.extend(compare(models.path(), &MODES[..1], Some("realtime")));
     assert!(bad.is_empty(), "CLI and HTTP disagree:\n{}", bad.join("\n"));
 }
 
@@ -237,7 +245,11 @@ fn label_and_segment_agree_with_the_installed_models() {
     if modes.is_empty() {
         return;
     }
-    let bad = compare(&models, &modes);
+    let mut bad = compare(&models, &modes, None);
+    // The realtime profile of the default mode (its prior twin when installed).
+    if modes.iter().any(|(m, _)| *m == "default") {
+        bad.extend(compare(&models, &MODES[..1], Some("realtime")));
+    }
     assert!(bad.is_empty(), "CLI and HTTP disagree:\n{}", bad.join("\n"));
 }
 
@@ -267,6 +279,14 @@ fn mode_names_and_bad_depth_are_one_rule_in_both_front_ends() {
     assert_eq!(s, 422, "{j}");
     assert!(j["message"].as_str().is_some_and(|m| m.contains(want)), "{j}");
     let o = freespace(&["label", images.to_str().unwrap_or(""), "--out", out.to_str().unwrap_or(""), "--mode", "best"], models.path());
+    assert!(!o.status.success() && text(&o).contains(want), "{}", text(&o));
+
+    // An unknown profile: the same message from both.
+    let want = "unknown profile 'fast' (expected default or realtime)";
+    let (s, j) = segment(server.addr, &[("image", &photo)], &[("profile", "fast")]);
+    assert_eq!((s, j["error"].as_str()), (422, Some("bad_field")), "{j}");
+    assert!(j["message"].as_str().is_some_and(|m| m.contains(want)), "{j}");
+    let o = freespace(&["label", images.to_str().unwrap_or(""), "--out", out.to_str().unwrap_or(""), "--profile", "fast"], models.path());
     assert!(!o.status.success() && text(&o).contains(want), "{}", text(&o));
 
     // 8-bit depth is rejected by both, with the same rule's message.

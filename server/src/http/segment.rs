@@ -12,6 +12,7 @@ use axum::Json;
 use base64::Engine as _;
 use freespace_core::image::DepthScale;
 use freespace_core::pipeline::{Mode, UnknownMode};
+use freespace_labeller::policy::Profile;
 use serde::Serialize;
 use utoipa::ToSchema;
 
@@ -45,6 +46,9 @@ pub struct SegmentForm {
     mode: Option<String>,
     /// Superpixel count, 16..=5000 (`auto`).
     superpixels: Option<u32>,
+    /// Speed/accuracy profile for `auto`: `default` (as `freespace label`) or `realtime` (the
+    /// ROS 2 node's default; as `freespace label --profile realtime`: same masks).
+    profile: Option<String>,
     /// Label value that is not scored (e.g. 255 for "unknown"), 0..=65535.
     label_ignore: Option<u32>,
     /// `false` to leave the depth map out of the JSON (default `true`).
@@ -127,6 +131,7 @@ struct Form {
     k: Option<usize>,
     mode: Option<Mode>,
     superpixels: Option<usize>,
+    profile: Option<Profile>,
     label_ignore: Option<u16>,
     include_depth: Option<bool>,
 }
@@ -172,7 +177,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                     _ => f.depth = Some(bytes),
                 }
             }
-            "method" | "k" | "mode" | "superpixels" | "label_ignore" | "include_depth" => {
+            "method" | "k" | "mode" | "superpixels" | "profile" | "label_ignore" | "include_depth" => {
                 let v = read_text(&name, field).await?;
                 let v = v.trim().to_string();
                 match name.as_str() {
@@ -185,6 +190,8 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
                     }
                     "k" => f.k = Some(parse("k", &v, 2usize, 16)?),
                     "superpixels" => f.superpixels = Some(parse("superpixels", &v, 16usize, 5000)?),
+                    // `Profile`'s own parser, as for `freespace label --profile`.
+                    "profile" => f.profile = Some(v.parse::<Profile>().map_err(|e| ApiError::unprocessable("bad_field", format!("field 'profile': {}", echo(&e))))?),
                     "label_ignore" => f.label_ignore = Some(parse("label_ignore", &v, 0u16, u16::MAX)?),
                     "mode" => {
                         // `Mode`'s own parser, as for `freespace label --mode`.
@@ -202,7 +209,7 @@ async fn read_form(mut mp: Multipart) -> Result<Form, ApiError> {
             other => {
                 return Err(ApiError::bad_request(
                     "unknown_field",
-                    format!("unknown field '{}'; expected image, label, depth, method, k, mode, superpixels, label_ignore, include_depth", echo(other)),
+                    format!("unknown field '{}'; expected image, label, depth, method, k, mode, superpixels, profile, label_ignore, include_depth", echo(other)),
                 ))
             }
         }
@@ -311,6 +318,7 @@ pub async fn segment(
         k: form.k,
         mode: form.mode,
         superpixels: form.superpixels,
+        profile: form.profile.unwrap_or_default(),
         label_ignore: form.label_ignore,
         want_depth: !want_png && form.include_depth.unwrap_or(true),
     };

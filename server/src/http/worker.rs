@@ -19,7 +19,7 @@ use freespace_core::image::{DepthScale, Mask};
 use freespace_core::metrics::confusion;
 use freespace_core::pipeline::Mode;
 use freespace_labeller::label::{ms, LabelError, Labeller, LabellerConfig};
-use freespace_labeller::policy::{LabelRequest, Policy};
+use freespace_labeller::policy::{LabelRequest, Policy, Profile};
 use freespace_labeller::models::SegmenterModel;
 use freespace_labeller::runtime::SessionConfig;
 use serde::Serialize;
@@ -62,6 +62,8 @@ pub struct SegmentJob {
     pub mode: Option<Mode>,
     /// DASP superpixel count.
     pub superpixels: Option<usize>,
+    /// Speed/accuracy profile (method `auto`).
+    pub profile: Profile,
     /// Label value not scored.
     pub label_ignore: Option<u16>,
     /// Encode depth for the JSON response.
@@ -280,6 +282,7 @@ struct Worker {
 /// within one the models run in turn.
 fn label_request(job: &SegmentJob, threads: usize) -> LabelRequest {
     LabelRequest {
+        profile: job.profile,
         mode: job.mode,
         k: job.k,
         superpixels: job.superpixels,
