@@ -783,8 +783,8 @@ impl Annotator<'_> {
             k: m.k,
             ..Default::default()
         };
-        let (w, hgt) = (info.width as usize, info.height as usize);
-        if convert::camera_info_intrinsics(&info, w.max(1), hgt.max(1)).is_none() {
+        let (w, hgt) = (info.width, info.height);
+        if !convert::camera_info_is_usable(&info) {
             *self.report.rejected.entry("bad_camera_info".into()).or_default() += 1;
             self.problem(format!(
                 "{}: camera info {}.{:09} has no usable intrinsics (k = {:?}, {w}x{hgt}); the default field of view is used",

@@ -269,6 +269,12 @@ pub fn camera_info_intrinsics(info: &CameraInfo, width: usize, height: usize) ->
     Some(Intrinsics { fx_px: (fx * sx) as f32, fy_px: (fy * sy) as f32, cx_px: ((cx + 0.5) * sx) as f32, cy_px: ((cy + 0.5) * sy) as f32 })
 }
 
+/// Whether `info` has usable intrinsics at its own calibrated size (the check the node and
+/// `annotate` apply to each `CameraInfo` before keeping it).
+pub fn camera_info_is_usable(info: &CameraInfo) -> bool {
+    camera_info_intrinsics(info, (info.width as usize).max(1), (info.height as usize).max(1)).is_some()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

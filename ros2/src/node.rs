@@ -691,8 +691,8 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                     match s.take() {
                         Ok(Some((m, _))) => {
                             Stats::inc(&stats.camera_info_received);
-                            let (w, h) = (m.width as usize, m.height as usize);
-                            if convert::camera_info_intrinsics(&m, w.max(1), h.max(1)).is_none() {
+                            let (w, h) = (m.width, m.height);
+                            if !convert::camera_info_is_usable(&m) {
                                 let n = stats.warn("bad_camera_info");
                                 if worth_logging(n) {
                                     log(format!("warning: camera info {}.{:09} has no usable intrinsics (k = {:?}, {w}x{h}); the default field of view is used (bad_camera_info #{n})", m.header.stamp.sec, m.header.stamp.nanosec, m.k));
