@@ -782,7 +782,7 @@ pub fn quantize_folder(
     manifest.name = Some(name.to_string());
     let base = manifest
         .description
-        .split(" [int8:")
+        .split(freespace_labeller::models::manifest::INT8_MARK)
         .next()
         .unwrap_or_default()
         .to_string();

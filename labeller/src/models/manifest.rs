@@ -394,6 +394,10 @@ pub struct Manifest {
     pub semantic_prior: Option<SemanticPriorSpec>,
 }
 
+/// What the int8 quantiser (`freespace models quantize`, `models import`) appends to the
+/// description of every model it writes: `"<description> [int8: …]"`.
+pub const INT8_MARK: &str = " [int8:";
+
 impl Manifest {
     /// Parses and validates manifest text; `path` is only used in messages.
     pub fn parse(text: &str, path: &Path) -> Result<Self, ManifestError> {
@@ -451,6 +455,11 @@ impl Manifest {
     /// Display name, falling back to `fallback` (e.g. the folder name).
     pub fn display_name(&self, fallback: &str) -> String {
         self.name.clone().unwrap_or_else(|| fallback.to_string())
+    }
+
+    /// Whether the description carries the int8 quantiser's mark ([`INT8_MARK`]).
+    pub fn is_int8(&self) -> bool {
+        self.description.contains(INT8_MARK)
     }
 
     /// Output names the role reads.

@@ -916,6 +916,7 @@ fn segment(
 pub struct SegmenterModel {
     handle: ModelHandle,
     spec: manifest::SegmenterSpec,
+    int8: bool,
 }
 
 impl SegmenterModel {
@@ -935,11 +936,53 @@ impl SegmenterModel {
                 expected: "segmenter",
                 found: handle.manifest.role.as_str(),
             })?;
-        Ok(Self { handle, spec })
+        // A derived segmenter reads another folder's file (`../deeplabv3_ade20k_int8/…`):
+        // that folder's manifest says whether the file is the quantiser's.
+        let int8 = handle.manifest.is_int8()
+            || handle
+                .model_path
+                .parent()
+                .and_then(|d| Manifest::load(d).ok())
+                .is_some_and(|m| m.is_int8());
+        Ok(Self { handle, spec, int8 })
     }
     /// The shared handle.
     pub fn handle(&mut self) -> &mut ModelHandle {
         &mut self.handle
+    }
+    /// The model's name: the manifest's `name`, else its folder's.
+    pub fn name(&self) -> &str {
+        self.handle.name()
+    }
+    /// The input tensor's `(width, height)` when the manifest fixes it (`None`: sized from the
+    /// image, `multiple_of`).
+    pub fn input_size(&self) -> Option<(u32, u32)> {
+        match self.handle.manifest.input.size {
+            SizePolicy::Fixed { width, height } => Some((width, height)),
+            SizePolicy::MultipleOf { .. } => None,
+        }
+    }
+    /// Whether the model file is an int8 one written by the project's quantiser
+    /// ([`manifest::INT8_MARK`] in its own or its file's folder's manifest).
+    pub fn is_int8(&self) -> bool {
+        self.int8
+    }
+    /// One line naming the segmenter for logs and diagnostics: `name (WxH, float|int8)`, e.g.
+    /// `deeplabv3_ade20k_walkable_257 (257x257, float)`; a `multiple_of` input reads
+    /// `long side L, multiple of M`.
+    pub fn describe(&self) -> String {
+        let size = match self.handle.manifest.input.size {
+            SizePolicy::Fixed { width, height } => format!("{width}x{height}"),
+            SizePolicy::MultipleOf {
+                multiple,
+                long_side,
+            } => format!(
+                "long side {}, multiple of {multiple}",
+                self.handle.long_side.unwrap_or(long_side)
+            ),
+        };
+        let precision = if self.int8 { "int8" } else { "float" };
+        format!("{} ({size}, {precision})", self.name())
     }
     /// Free-space probability and arg-max mask at the image size.
     pub fn predict(&mut self, image: &RgbImage) -> Result<Segmentation, ModelError> {

@@ -343,6 +343,9 @@ fn segmenter_and_prior_fixtures() {
         &seg_manifest(Role::Segmenter, "logits", multiple(4, 32), Fit::Stretch),
     );
     let mut m = SegmenterModel::open(&d, &cfg()).expect("open");
+    // Named by its folder (no manifest name), sized from the image, float.
+    assert_eq!(m.describe(), "seg (long side 32, multiple of 4, float)");
+    assert_eq!((m.name(), m.input_size(), m.is_int8()), ("seg", None, false));
     let mut img = solid(32, 32, [0, 0, 0]);
     for y in 16..32 {
         for x in 0..32 {
@@ -353,6 +356,31 @@ fn segmenter_and_prior_fixtures() {
     assert_eq!((s.width, s.height, s.num_classes), (32, 32, 2));
     assert!(!s.argmax.get(5, 2) && s.argmax.get(5, 30));
     assert!(s.probability[2 * 32 + 5] < 0.05 && s.probability[30 * 32 + 5] > 0.99);
+    // A fixed input with a manifest name; int8 when its own manifest carries the quantiser's
+    // mark, or when it reads the file of a folder whose manifest does (a derived segmenter).
+    let mut fixed = seg_manifest(
+        Role::Segmenter,
+        "logits",
+        SizePolicy::Fixed { width: 32, height: 24 },
+        Fit::Letterbox,
+    );
+    fixed.name = Some("seg_fixed".into());
+    let d = write(tmp.path(), "seg_fixed", &seg, &fixed);
+    let f = SegmenterModel::open(&d, &cfg()).expect("open fixed");
+    assert_eq!(f.describe(), "seg_fixed (32x24, float)");
+    assert_eq!(f.input_size(), Some((32, 24)));
+    let mut q = fixed.clone();
+    q.name = Some("seg_q".into());
+    q.description = format!("a segmenter{} QDQ …]", manifest::INT8_MARK);
+    let dq = write(tmp.path(), "seg_q", &seg, &q);
+    assert_eq!(SegmenterModel::open(&dq, &cfg()).expect("open q").describe(), "seg_q (32x24, int8)");
+    let mut derived = fixed.clone();
+    derived.name = Some("seg_q_walkable".into());
+    derived.file = "../seg_q/model.onnx".into();
+    let dd = tmp.path().join("seg_q_walkable");
+    derived.save(&dd).expect("save derived");
+    let dm = SegmenterModel::open(&dd, &cfg()).expect("open derived");
+    assert!(dm.is_int8(), "{}", dm.describe());
 
     // Prior with three classes, full-resolution logits (Resize inside), letterboxed fixed input.
     let prior = fixtures::segmenter(
