@@ -4,6 +4,7 @@
 
 pub mod align;
 pub mod appearance;
+pub mod cloud;
 pub mod cluster;
 pub mod dasp;
 pub mod geometry;
@@ -11,6 +12,7 @@ pub mod grid;
 pub mod image;
 pub mod linalg;
 pub mod metrics;
+pub mod mount;
 pub mod pipeline;
 pub mod postprocess;
 pub mod rng;
