@@ -579,7 +579,22 @@ fn overload_gives_503_with_retry_after_and_sigterm_finishes_in_flight() {
             .status
         })
     };
-    std::thread::sleep(Duration::from_millis(150));
+    // Wait until the server reports it in flight (the /metrics request counts itself too).
+    let t0 = Instant::now();
+    loop {
+        let (_, m) = get(&s, "/metrics");
+        let text = String::from_utf8_lossy(&m).to_string();
+        let n: f64 = text
+            .lines()
+            .find_map(|l| l.strip_prefix("freespace_requests_in_flight ").and_then(|v| v.trim().parse().ok()))
+            .unwrap_or(0.0);
+        if n >= 2.0 {
+            break;
+        }
+        assert!(!in_flight.is_finished(), "the request finished before /metrics showed it in flight:\n{text}");
+        assert!(t0.elapsed() < Duration::from_secs(120), "the request is not in flight after 120 s:\n{text}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let pid = s.child.id().to_string();
     let killed = Command::new("kill").args(["-TERM", &pid]).status().expect("kill");
     assert!(killed.success());
@@ -591,8 +606,8 @@ fn overload_gives_503_with_retry_after_and_sigterm_finishes_in_flight() {
             break;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "server did not exit after SIGTERM"
+            t0.elapsed() < Duration::from_secs(120),
+            "server did not exit within 120 s of SIGTERM"
         );
         std::thread::sleep(Duration::from_millis(50));
     }

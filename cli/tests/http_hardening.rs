@@ -7,8 +7,9 @@
 //!   `--request-timeout`), the connection cap (`--max-connections`), SIGTERM with a stalled
 //!   upload (`--shutdown-grace`);
 //! - every error is JSON (404, 405, 414, 431), and what hyper answers itself (malformed heads);
-//! - hostile images: an ICC-profile bomb, a JPEG declaring 6000×6000 in a few hundred bytes, a
-//!   PNG declaring more pixels than deflate can hold; messages in the user's terms;
+//! - hostile images: an ICC-profile bomb, a JPEG declaring 6000×6000 in a few hundred bytes (and
+//!   one padded with 300 KB of comments, refused from its scan's size), a PNG declaring more
+//!   pixels than deflate can hold; messages in the user's terms;
 //! - what is echoed (form values, field names, content types, request ids) is capped;
 //! - a label that is entirely `label_ignore` gives null metrics and a note.
 
@@ -48,7 +49,7 @@ fn read_until_closed(s: &mut TcpStream, wait: Duration) -> (Vec<u8>, bool) {
 
 /// Reads one response with a `content-length` body from a kept-alive connection.
 fn read_response(s: &mut TcpStream) -> (u16, String) {
-    s.set_read_timeout(Some(Duration::from_secs(5))).expect("timeout");
+    s.set_read_timeout(Some(PATIENCE)).expect("timeout");
     let mut buf = Vec::new();
     let mut b = [0u8; 1];
     while !buf.ends_with(b"\r\n\r\n") {
@@ -73,6 +74,19 @@ fn read_response(s: &mut TcpStream) -> (u16, String) {
 
 fn connect(addr: SocketAddr) -> TcpStream {
     TcpStream::connect(addr).expect("connect")
+}
+
+/// How long a test waits for what the server reports before failing: generous, so a busy
+/// machine (load average 10 on 2 cores) slows a test down instead of failing it.
+const PATIENCE: Duration = Duration::from_secs(60);
+
+/// Calls `done` every 20 ms until it returns `true`; panics naming `what` after [`PATIENCE`].
+fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !done() {
+        assert!(t0.elapsed() < PATIENCE, "timed out after {PATIENCE:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 fn metrics_text(s: &Server) -> String {
@@ -120,28 +134,35 @@ fn idle_sockets_and_half_sent_heads_are_closed_after_the_header_timeout() {
     // Half a head.
     let mut half = connect(s.addr);
     half.write_all(b"GET /healthz HTTP/1.1\r\nHost: t\r\n").expect("write");
-    // A head trickled at 10 bytes/s: it would take 6 s.
+    // A head trickled at 10 bytes/s: it would take 30 s, so the server must close it before
+    // the last byte (a write fails once the server has closed).
     let addr = s.addr;
     let trickle = std::thread::spawn(move || {
         let mut t = connect(addr);
-        let head = b"GET /healthz HTTP/1.1\r\nHost: t\r\nUser-Agent: slowloris/1.0\r\n\r\n";
-        let t0 = Instant::now();
-        for b in head {
-            if t.write_all(&[*b]).is_err() {
-                return (true, t0.elapsed());
+        let head = format!("GET /healthz HTTP/1.1\r\nHost: t\r\nUser-Agent: slowloris/{}\r\n\r\n", "1".repeat(240));
+        let _ = t.set_read_timeout(Some(Duration::from_millis(100)));
+        let mut buf = [0u8; 256];
+        for (sent, b) in head.bytes().enumerate() {
+            if t.write_all(&[b]).is_err() {
+                return Ok(sent);
             }
-            std::thread::sleep(Duration::from_millis(100));
+            // The pace: one byte per 100 ms, reading what the server may send meanwhile.
+            match t.read(&mut buf) {
+                Ok(0) => return Ok(sent + 1),
+                Ok(n) => return Err(format!("answered: {:?}", String::from_utf8_lossy(&buf[..n]))),
+                Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {}
+                Err(_) => return Ok(sent + 1),
+            }
         }
-        let (got, closed) = read_until_closed(&mut t, Duration::from_secs(1));
-        (closed && got.is_empty(), t0.elapsed())
+        Err(format!("all {} bytes of the head were accepted", head.len()))
     });
     for (name, c) in [("idle", &mut idle), ("half head", &mut half)] {
-        let (got, closed) = read_until_closed(c, Duration::from_secs(5));
-        assert!(closed, "{name}: still open after 5 s with --header-timeout 0.5");
+        let (got, closed) = read_until_closed(c, PATIENCE);
+        assert!(closed, "{name}: still open after {PATIENCE:?} with --header-timeout 0.5");
         assert!(got.is_empty(), "{name}: {:?}", String::from_utf8_lossy(&got));
     }
-    let (closed, after) = trickle.join().expect("trickle");
-    assert!(closed && after < Duration::from_secs(5), "trickled head: closed {closed} after {after:?}");
+    let sent = trickle.join().expect("trickle");
+    assert!(sent.is_ok(), "trickled head not closed by --header-timeout 0.5: {sent:?}");
     // The server still answers, and counted the three.
     assert_eq!(get(&s, "/healthz").0, 200);
     let m = metrics_text(&s);
@@ -156,17 +177,18 @@ fn idle_keep_alive_connections_are_closed_and_reusable_until_then() {
     let s = start_env(
         empty_models(),
         &["--workers", "1"],
-        &[("FREESPACE_HEADER_TIMEOUT", "0.3"), ("FREESPACE_KEEP_ALIVE_TIMEOUT", "1.5")],
+        &[("FREESPACE_HEADER_TIMEOUT", "0.3"), ("FREESPACE_KEEP_ALIVE_TIMEOUT", "5")],
     );
     let mut c = connect(s.addr);
     for i in 0..3 {
         c.write_all(b"GET /healthz HTTP/1.1\r\nHost: t\r\n\r\n").expect("write");
         let (status, body) = read_response(&mut c);
         assert_eq!((status, body.as_str()), (200, "ok\n"), "request {i}");
-        std::thread::sleep(Duration::from_millis(700));
+        // Idle for over 3 header timeouts, well within the keep-alive one.
+        std::thread::sleep(Duration::from_millis(1000));
     }
-    let (got, closed) = read_until_closed(&mut c, Duration::from_secs(5));
-    assert!(closed, "idle keep-alive connection still open after 5 s with --keep-alive-timeout 1.5");
+    let (got, closed) = read_until_closed(&mut c, PATIENCE);
+    assert!(closed, "idle keep-alive connection still open after {PATIENCE:?} with --keep-alive-timeout 5");
     assert!(got.is_empty());
     let m = metrics_text(&s);
     assert!(
@@ -220,7 +242,7 @@ fn a_trickled_upload_gets_408_after_the_body_timeout() {
         &["--workers", "1"],
         &[("FREESPACE_BODY_TIMEOUT", "0.5"), ("FREESPACE_REQUEST_TIMEOUT", "30")],
     );
-    let r = trickle_upload(s.addr, 5000, Duration::from_secs(5)).expect("no answer within 5 s with --body-timeout 0.5");
+    let r = trickle_upload(s.addr, 5000, PATIENCE).expect("no answer in time with --body-timeout 0.5");
     assert_eq!(r.status, 408, "{}", String::from_utf8_lossy(&r.body));
     assert_eq!(error_json(&r)["error"], "body_timeout");
     assert_eq!(get(&s, "/healthz").0, 200);
@@ -233,7 +255,7 @@ fn the_request_timeout_bounds_a_trickled_upload_too() {
         &["--workers", "1"],
         &[("FREESPACE_BODY_TIMEOUT", "60"), ("FREESPACE_REQUEST_TIMEOUT", "0.5")],
     );
-    let r = trickle_upload(s.addr, 5000, Duration::from_secs(5)).expect("no answer within 5 s with --request-timeout 0.5");
+    let r = trickle_upload(s.addr, 5000, PATIENCE).expect("no answer in time with --request-timeout 0.5");
     assert_eq!(r.status, 408, "{}", String::from_utf8_lossy(&r.body));
     let j = error_json(&r);
     assert_eq!(j["error"], "request_timeout");
@@ -245,14 +267,24 @@ fn connections_beyond_the_cap_get_503_and_are_closed_at_once() {
     let s = start_env(
         empty_models(),
         &["--workers", "1"],
-        &[("FREESPACE_MAX_CONNECTIONS", "3"), ("FREESPACE_HEADER_TIMEOUT", "30")],
+        &[
+            ("FREESPACE_MAX_CONNECTIONS", "3"),
+            ("FREESPACE_HEADER_TIMEOUT", "600"),
+            ("FREESPACE_KEEP_ALIVE_TIMEOUT", "600"),
+        ],
     );
-    let held: Vec<TcpStream> = (0..3).map(|_| connect(s.addr)).collect();
-    std::thread::sleep(Duration::from_millis(200));
+    // Two idle connections and a kept-alive third that asks /metrics until the server reports
+    // all three accepted: then the cap is reached.
+    let held: Vec<TcpStream> = (0..2).map(|_| connect(s.addr)).collect();
+    let mut probe = connect(s.addr);
+    wait_until("freespace_connections_open 3 on /metrics", || {
+        probe.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\n\r\n").expect("write");
+        metric(&read_response(&mut probe).1, "freespace_connections_open") == Some(3.0)
+    });
     for i in 0..2 {
         let mut c = connect(s.addr);
-        let (got, closed) = read_until_closed(&mut c, Duration::from_secs(3));
-        assert!(closed, "extra connection {i} still open after 3 s with --max-connections 3");
+        let (got, closed) = read_until_closed(&mut c, PATIENCE);
+        assert!(closed, "extra connection {i} still open after {PATIENCE:?} with --max-connections 3");
         let text = String::from_utf8_lossy(&got).to_string();
         assert!(text.starts_with("HTTP/1.1 503 "), "{text}");
         let body = text.split("\r\n\r\n").nth(1).unwrap_or("");
@@ -260,18 +292,19 @@ fn connections_beyond_the_cap_get_503_and_are_closed_at_once() {
         assert_eq!(j["error"], "too_many_connections");
     }
     drop(held);
+    drop(probe);
     // Once the held ones are gone, requests are served again.
     let t0 = Instant::now();
     loop {
         let mut c = connect(s.addr);
         c.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").expect("write");
-        let (got, _) = read_until_closed(&mut c, Duration::from_secs(3));
+        let (got, _) = read_until_closed(&mut c, PATIENCE);
         let text = String::from_utf8_lossy(&got).to_string();
         if text.starts_with("HTTP/1.1 200") {
             assert!(metric(&text, "freespace_connections_refused_total").unwrap_or(0.0) >= 2.0, "{text}");
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(5), "not served after the held connections closed: {text}");
+        assert!(t0.elapsed() < PATIENCE, "not served after the held connections closed: {text}");
         std::thread::sleep(Duration::from_millis(50));
     }
 }
@@ -293,7 +326,10 @@ fn sigterm_drops_a_stalled_upload_after_the_shutdown_grace() {
         format!("POST /segment HTTP/1.1\r\nHost: t\r\nContent-Type: {MP}\r\nContent-Length: 100000\r\n\r\n--freespaceTESTboundary7MA4YWxk\r\n").as_bytes(),
     )
     .expect("write");
-    std::thread::sleep(Duration::from_millis(300));
+    // The upload is in flight once its head is read (the /metrics request counts itself).
+    wait_until("freespace_requests_in_flight 2 on /metrics (the stalled upload and this request)", || {
+        metric(&metrics_text(&s), "freespace_requests_in_flight").is_some_and(|n| n >= 2.0)
+    });
     let pid = s.child.id().to_string();
     assert!(Command::new("kill").args(["-TERM", &pid]).status().expect("kill").success());
     let t0 = Instant::now();
@@ -302,13 +338,13 @@ fn sigterm_drops_a_stalled_upload_after_the_shutdown_grace() {
             break st;
         }
         assert!(
-            t0.elapsed() < Duration::from_secs(10),
-            "still running 10 s after SIGTERM with a stalled upload and --shutdown-grace 0.5"
+            t0.elapsed() < PATIENCE,
+            "still running {PATIENCE:?} after SIGTERM with a stalled upload and --shutdown-grace 0.5"
         );
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(status.success(), "exit status {status}");
-    let (_, closed) = read_until_closed(&mut c, Duration::from_secs(2));
+    let (_, closed) = read_until_closed(&mut c, PATIENCE);
     assert!(closed, "the stalled connection was not closed");
 }
 
@@ -525,6 +561,60 @@ fn images_declaring_more_pixels_than_their_bytes_can_hold_are_refused() {
     assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
 }
 
+/// `jpg` with `pad` bytes of comment (COM) segments inserted after its start-of-image marker.
+fn jpeg_padded(jpg: &[u8], pad: usize) -> Vec<u8> {
+    let mut b = jpg[..2].to_vec();
+    let mut left = pad;
+    while left > 0 {
+        let n = left.min(65533);
+        b.extend_from_slice(&[0xFF, 0xFE]);
+        b.extend_from_slice(&((n + 2) as u16).to_be_bytes());
+        b.extend(std::iter::repeat_n(b' ', n));
+        left -= n;
+    }
+    b.extend_from_slice(&jpg[2..]);
+    b
+}
+
+#[test]
+fn a_forged_jpeg_padded_with_comments_is_refused_from_its_scan_size() {
+    let s = start(empty_models(), &["--workers", "1"]);
+    // A 16×16 photo's scan under a frame header claiming 6000×6000, padded with 300 KB of
+    // comments: the file passes the 8000 bytes per megapixel rule (288 000 bytes), its scan
+    // does not. Decoded, it was a grey 36 Mpx image (+208 MB of peak RSS, 6 s).
+    let jpg = jpeg_of(&RgbImage::from_raw(16, 16, vec![90u8; 16 * 16 * 3]).expect("img"), 80);
+    let fake = jpeg_padded(&jpeg_claiming(&jpg, 6000, 6000), 300_000);
+    assert!(fake.len() > 288_000);
+    let scan = freespace_server::http::decode::jpeg_scans(&fake).data_bytes;
+    assert!(scan < 100, "scan of {scan} bytes");
+    let before = vm_hwm_kb(s.child.id());
+    let r = post(s.addr, &[Part::File("image", &fake)]);
+    assert_eq!(r.status, 422, "{}", String::from_utf8_lossy(&r.body));
+    let j = error_json(&r);
+    assert_eq!(j["error"], "implausible_size");
+    let m = j["message"].as_str().unwrap_or("");
+    assert!(
+        m.contains("6000x6000") && m.contains(&format!("only {scan} of its {} bytes are compressed image data", fake.len()))
+            && m.contains("--min-jpeg-bytes-per-mpx"),
+        "{m}"
+    );
+    if let (Some(a), Some(b)) = (before, vm_hwm_kb(s.child.id())) {
+        assert!(b - a < 50_000, "peak RSS grew by {} MB on the forged JPEG", (b - a) / 1000);
+        println!("forged 6000x6000 JPEG: server VmHWM {a} kB -> {b} kB");
+    }
+    // Real JPEGs keep passing, padded with comments or not: rendered scenes and flat images,
+    // small and large, at quality 75-95.
+    let flat = RgbImage::from_raw(64, 48, vec![128u8; 64 * 48 * 3]).expect("img");
+    for (name, img) in [("scene 640x480", scene(640, 480, 4).rgb), ("scene 64x48", scene(64, 48, 4).rgb), ("flat 64x48", flat)] {
+        for q in [75u8, 95] {
+            for pad in [0, 70_000] {
+                let r = post(s.addr, &[Part::File("image", &jpeg_padded(&jpeg_of(&img, q), pad))]);
+                assert_eq!(r.status, 200, "{name} q{q} + {pad} comment bytes: {}", String::from_utf8_lossy(&r.body));
+            }
+        }
+    }
+}
+
 #[test]
 fn the_jpeg_floor_can_be_relaxed() {
     let s = start_env(empty_models(), &["--workers", "1"], &[("FREESPACE_MIN_JPEG_BYTES_PER_MPX", "0")]);
@@ -536,7 +626,8 @@ fn the_jpeg_floor_can_be_relaxed() {
 }
 
 /// The floor's margin on real photos: the 65 hospital photos, re-encoded as JPEG at quality 5
-/// (far below any camera's), keep well above 8000 bytes per megapixel. Skips without the data.
+/// (far below any camera's), keep well above 8000 bytes per megapixel of compressed image data
+/// (the scans alone, as the server counts them). Skips without the data.
 #[test]
 fn jpeg_floor_leaves_real_photos_alone() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/hospital/images");
@@ -554,13 +645,14 @@ fn jpeg_floor_leaves_real_photos_alone() {
         JpegEncoder::new_with_quality(&mut out, 5)
             .write_image(rgb.as_raw(), w, h, ExtendedColorType::Rgb8)
             .expect("jpeg");
-        let per_mpx = out.len() as f64 / (w as f64 * h as f64 / 1e6);
+        let scan = freespace_server::http::decode::jpeg_scans(&out).data_bytes;
+        let per_mpx = scan as f64 / (w as f64 * h as f64 / 1e6);
         n += 1;
         if per_mpx < worst.0 {
             worst = (per_mpx, e.file_name().to_string_lossy().to_string());
         }
     }
-    println!("{n} hospital photos at JPEG quality 5: at least {:.0} bytes per megapixel ({})", worst.0, worst.1);
+    println!("{n} hospital photos at JPEG quality 5: at least {:.0} scan bytes per megapixel ({})", worst.0, worst.1);
     assert!(n > 0);
     assert!(worst.0 > 2.0 * 8000.0, "{worst:?}");
 }
@@ -664,14 +756,28 @@ fn request_ids_are_sanitised() {
         assert_eq!(r.status, 200);
         r.header("x-request-id").unwrap_or("").to_string()
     };
+    // A made-up id is r<8 hex digits of this process>-<counter>.
+    let generated = |got: &str| -> Option<(String, u64)> {
+        let (tag, n) = got.strip_prefix('r')?.split_once('-')?;
+        (tag.len() == 8 && tag.bytes().all(|b| b.is_ascii_hexdigit())).then_some(())?;
+        Some((tag.to_string(), n.parse().ok()?))
+    };
+    let mut seen = Vec::new();
     for bad in ["a".repeat(5000), "abc\"<script>".to_string(), "with space".to_string(), "a;b=c".to_string()] {
         let got = id_of(&bad);
         assert_ne!(got, bad);
-        assert!(got.starts_with('r') && got[1..].bytes().all(|b| b.is_ascii_digit()), "{got}");
+        seen.push(generated(&got).unwrap_or_else(|| panic!("not a generated id: {got}")));
     }
+    assert!(seen.windows(2).all(|w| w[0].0 == w[1].0 && w[0].1 < w[1].1), "{seen:?}");
     let good = format!("trace-{}:span_1.2", "0123456789abcdef".repeat(7));
     assert!(good.len() <= 128);
     assert_eq!(id_of(&good), good);
+    // A second replica (another process on the same host, as behind a load balancer) makes
+    // ids with another tag, so the two never collide in merged logs.
+    let other = start(empty_models(), &["--workers", "1"]);
+    let r = raw(other.addr, "GET /healthz HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n", b"");
+    let theirs = generated(r.header("x-request-id").unwrap_or("")).expect("a generated id");
+    assert_ne!(theirs.0, seen[0].0, "two server processes share the id tag {}", theirs.0);
 }
 
 // ---- 5. vacuous scores ---------------------------------------------------------------------

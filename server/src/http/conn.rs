@@ -125,20 +125,23 @@ impl AsyncWrite for Counted {
     }
 }
 
-/// Marks a request in flight for as long as the service future lives.
-struct Busy(Arc<Activity>);
+/// Marks a request in flight (for the watchdog and `freespace_requests_in_flight`) for as long
+/// as the service future lives.
+struct Busy(Arc<Activity>, Arc<Metrics>);
 
 impl Busy {
-    fn start(act: Arc<Activity>) -> Busy {
+    fn start(act: Arc<Activity>, metrics: Arc<Metrics>) -> Busy {
         act.requests.fetch_add(1, Ordering::Relaxed);
         act.in_flight.fetch_add(1, Ordering::Relaxed);
-        Busy(act)
+        metrics.requests_in_flight.fetch_add(1, Ordering::Relaxed);
+        Busy(act, metrics)
     }
 }
 
 impl Drop for Busy {
     fn drop(&mut self) {
         self.0.in_flight.fetch_sub(1, Ordering::Relaxed);
+        self.1.requests_in_flight.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -238,8 +241,9 @@ async fn serve_conn(
         act: act.clone(),
     });
     let svc_act = act.clone();
+    let svc_metrics = metrics.clone();
     let svc = hyper::service::service_fn(move |req: hyper::Request<Incoming>| {
-        let busy = Busy::start(svc_act.clone());
+        let busy = Busy::start(svc_act.clone(), svc_metrics.clone());
         let mut req = req.map(Body::new);
         req.extensions_mut().insert(ConnectInfo(peer));
         let router = router.clone();

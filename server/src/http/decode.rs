@@ -7,11 +7,16 @@
 //!   expands at most 1032× (a 258-byte match in 2 bits), so a PNG smaller than its raw pixel
 //!   bytes / 1032 is truncated or lies about its size; this bound is exact, no valid file
 //!   breaks it. A JPEG photo must have at least `--min-jpeg-bytes-per-mpx` bytes per megapixel
-//!   it declares (default 8000). A Huffman-coded JPEG spends at least one bit per 8×8 block,
-//!   about 2 KB per megapixel, only flat synthetic images come near that, and camera photos
-//!   have sensor noise: the 65 hospital photos re-encoded at JPEG quality 5 (the `image`
-//!   crate's encoder) take at least 29 600 bytes per megapixel (`cli/tests/http_hardening.rs`,
-//!   `jpeg_floor_leaves_real_photos_alone`).
+//!   it declares (default 8000), counted twice: in the whole file, then in its compressed pixel
+//!   data alone, the entropy-coded bytes after each start-of-scan ([`jpeg_scans`]), so a forged
+//!   header padded with hundreds of kilobytes of comments or EXIF still fails (the decoder
+//!   would fill the missing pixels with grey: 6000×6000 from a 5-byte scan cost 208 MiB of
+//!   peak RSS and 1 s without models). A Huffman-coded JPEG spends at least one bit per 8×8 block, about 2 KB per
+//!   megapixel, only flat synthetic images come near that, and camera photos have sensor noise:
+//!   the 65 hospital photos re-encoded at JPEG quality 5 (the `image` crate's encoder) keep at
+//!   least 29 301 bytes of scan per megapixel (`cli/tests/http_hardening.rs`,
+//!   `jpeg_floor_leaves_real_photos_alone`), the crate's JPEGs of flat images at quality 75 at
+//!   least 11 720 (`server/tests/jpeg_scans.rs`).
 //!   Labels are exempt (flat masks compress far better, and a label must have the photo's size,
 //!   which passed the check).
 //!
@@ -241,12 +246,18 @@ pub fn decode(what: &str, bytes: &[u8], limits: DecodeLimits, jpeg_floor: bool) 
     let d = declared(format, bytes)
         .map_err(|why| ApiError::unprocessable("bad_image", format!("{what} is not a valid {fname}: {why}")))?;
     check_declared(what, &d, bytes.len(), limits, jpeg_floor)?;
-    if format == Format::Jpeg && !jpeg_complete(bytes) {
-        // The JPEG decoder fills a cut-off scan with grey instead of failing.
-        return Err(ApiError::unprocessable(
-            "bad_image",
-            format!("{what} is a truncated JPEG (no end-of-image marker after the last scan)"),
-        ));
+    let scans = (format == Format::Jpeg).then(|| jpeg_scans(bytes));
+    if let Some(sc) = &scans {
+        if !sc.complete {
+            // The JPEG decoder fills a cut-off scan with grey instead of failing.
+            return Err(ApiError::unprocessable(
+                "bad_image",
+                format!("{what} is a truncated JPEG (no end-of-image marker after the last scan)"),
+            ));
+        }
+        if jpeg_floor {
+            check_jpeg_scans(what, &d, bytes.len(), sc, limits)?;
+        }
     }
     let mut reader = reader;
     if format == Format::Png {
@@ -260,7 +271,11 @@ pub fn decode(what: &str, bytes: &[u8], limits: DecodeLimits, jpeg_floor: bool) 
         .map_err(|e| map_image_error(what, fname, &d, e))?;
     let (w, h) = decoder.dimensions();
     if (w, h) != (d.width, d.height) {
-        check_declared(what, &Declared { width: w, height: h, ..d }, bytes.len(), limits, jpeg_floor)?;
+        let d = Declared { width: w, height: h, ..d };
+        check_declared(what, &d, bytes.len(), limits, jpeg_floor)?;
+        if let (Some(sc), true) = (&scans, jpeg_floor) {
+            check_jpeg_scans(what, &d, bytes.len(), sc, limits)?;
+        }
     }
     let mut l = Limits::default();
     l.max_image_width = Some(w);
@@ -276,14 +291,95 @@ pub fn decode(what: &str, bytes: &[u8], limits: DecodeLimits, jpeg_floor: bool) 
     Ok(img)
 }
 
-/// Whether an end-of-image marker (`FF D9`) follows the last start-of-scan (`FF DA`): inside
-/// entropy-coded data `FF` is always stuffed (`FF 00`), so a cut scan has none.
-fn jpeg_complete(b: &[u8]) -> bool {
-    let last_sos = b.windows(2).rposition(|w| w == [0xFF, 0xDA]);
-    match last_sos {
-        Some(p) => b[p..].windows(2).any(|w| w == [0xFF, 0xD9]),
-        None => false,
+/// What a JPEG's segment walk finds ([`jpeg_scans`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct JpegScans {
+    /// Scans (`SOS` segments) found.
+    pub scans: u32,
+    /// Entropy-coded data bytes after the scans' headers (restart markers not counted): the
+    /// compressed pixels. Comments, EXIF, ICC profiles and tables are not in it.
+    pub data_bytes: u64,
+    /// Whether an end-of-image marker (`FF D9`) follows the last scan.
+    pub complete: bool,
+}
+
+/// Walks a JPEG's segments from the start-of-image marker, skipping each marker segment by its
+/// length (so thumbnails inside EXIF are not mistaken for scans) and measuring the
+/// entropy-coded data after each `SOS` up to the next marker (inside that data `FF` is always
+/// stuffed as `FF 00`, and `FF D0..D7` are restart markers). Bytes that are not a marker where
+/// one should be are skipped without being counted, so padding can never add to `data_bytes`.
+pub fn jpeg_scans(b: &[u8]) -> JpegScans {
+    let mut r = JpegScans::default();
+    let mut i = 2;
+    while i + 1 < b.len() {
+        if b[i] != 0xFF {
+            i += 1; // not a marker: resynchronise on the next FF
+            continue;
+        }
+        let m = b[i + 1];
+        match m {
+            0xFF => {
+                i += 1; // fill byte
+                continue;
+            }
+            0x00 | 0x01 | 0xD0..=0xD8 => {
+                i += 2;
+                continue;
+            }
+            0xD9 => {
+                r.complete = r.scans > 0;
+                return r;
+            }
+            _ => {}
+        }
+        let Some(len) = be16(b, i + 2).map(usize::from).filter(|&l| l >= 2) else {
+            return r;
+        };
+        i += 2 + len;
+        if m != 0xDA {
+            continue;
+        }
+        r.scans += 1;
+        r.complete = false;
+        while i < b.len() {
+            if b[i] != 0xFF {
+                r.data_bytes += 1;
+                i += 1;
+                continue;
+            }
+            match b.get(i + 1) {
+                Some(0x00) => {
+                    r.data_bytes += 2;
+                    i += 2;
+                }
+                Some(0xD0..=0xD7) => i += 2,
+                _ => break,
+            }
+        }
     }
+    r
+}
+
+/// Refuses a JPEG photo whose compressed pixel data is smaller than `--min-jpeg-bytes-per-mpx`
+/// per megapixel it declares: the file-size rule of [`check_declared`] measured on the scans
+/// alone, so a forged header padded with comments or EXIF cannot pass it.
+fn check_jpeg_scans(what: &str, d: &Declared, len: usize, scans: &JpegScans, limits: DecodeLimits) -> Result<(), ApiError> {
+    let floor = limits.min_jpeg_bytes_per_mpx;
+    let px = d.width as u64 * d.height as u64;
+    let data = scans.data_bytes;
+    if floor == 0 || (data as u128) * 1_000_000 >= px as u128 * floor as u128 {
+        return Ok(());
+    }
+    let mpx = px as f64 / 1e6;
+    Err(ApiError::unprocessable(
+        "implausible_size",
+        format!(
+            "{what} declares {}x{} ({mpx:.1} Mpx) but only {data} of its {len} bytes are compressed image data, {:.0} bytes per megapixel (the rest is headers, comments and metadata); a JPEG photo takes at least {floor} (--min-jpeg-bytes-per-mpx): the file is truncated or its header is forged",
+            d.width,
+            d.height,
+            data as f64 / mpx
+        ),
+    ))
 }
 
 /// A chunk name as png's `Debug` writes it (`char::escape_debug` of each byte taken as
@@ -598,6 +694,30 @@ mod tests {
         assert_eq!((d.width, d.height, d.bits_per_pixel), (1920, 1080, 24));
         assert!(declared(Format::Jpeg, &jpg[..12]).unwrap_err().contains("cut off"));
         assert!(declared(Format::Jpeg, &[0xFF, 0xD8, 0xFF, 0xDA, 0, 2]).unwrap_err().contains("before any frame header"));
+    }
+
+    #[test]
+    fn scans_are_measured_without_headers_restarts_or_thumbnails() {
+        // SOI; an APP1 holding a whole thumbnail (its SOS must not count); fill bytes; SOS with
+        // 3 data bytes, a stuffed FF 00, a restart marker, 2 more bytes; a second scan of 1
+        // byte; EOI.
+        let mut b = vec![0xFF, 0xD8, 0xFF, 0xE1, 0, 12, 0xFF, 0xD8, 0xFF, 0xDA, 0, 2, 9, 9, 0xFF, 0xD9];
+        b.extend_from_slice(&[0xFF, 0xFF, 0xDA, 0, 3, 1, 5, 6, 7, 0xFF, 0x00, 0xFF, 0xD3, 8, 9]);
+        b.extend_from_slice(&[0xFF, 0xC4, 0, 2, 0xFF, 0xDA, 0, 2, 4, 0xFF, 0xD9]);
+        assert_eq!(
+            jpeg_scans(&b),
+            JpegScans {
+                scans: 2,
+                data_bytes: 3 + 2 + 2 + 1,
+                complete: true
+            }
+        );
+        // Cut inside the scan: incomplete; no scan at all: nothing counted.
+        assert!(!jpeg_scans(&b[..b.len() - 2]).complete);
+        assert_eq!(jpeg_scans(&b[..16]), JpegScans::default());
+        // Junk between segments is skipped, not counted.
+        let junk = [0xFF, 0xD8, 1, 2, 3, 0xFF, 0xDA, 0, 2, 7, 0xFF, 0xD9];
+        assert_eq!(jpeg_scans(&junk).data_bytes, 1);
     }
 
     #[test]

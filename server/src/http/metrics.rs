@@ -1,6 +1,6 @@
 //! Prometheus text exposition, hand-rolled: request counts by route and status, latency
-//! histograms per route and per pipeline stage, queue depth and busy workers, open, refused and
-//! timed-out connections.
+//! histograms per route and per pipeline stage, queue depth and busy workers, requests in
+//! flight, open, refused and timed-out connections.
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
@@ -23,6 +23,9 @@ pub struct Metrics {
     pub rejected: AtomicU64,
     /// Connections being served.
     pub connections_open: AtomicI64,
+    /// Requests whose head has been read and whose response is not yet produced (a test or
+    /// a load balancer can wait on it instead of sleeping).
+    pub requests_in_flight: AtomicI64,
     /// Connections accepted and served.
     pub connections_accepted: AtomicU64,
     /// Connections closed at once because `--max-connections` were open.
@@ -106,6 +109,11 @@ impl Metrics {
                 "freespace_connections_open",
                 "Connections being served.",
                 self.connections_open.load(Ordering::Relaxed),
+            ),
+            (
+                "freespace_requests_in_flight",
+                "Requests read and not yet answered, this one included.",
+                self.requests_in_flight.load(Ordering::Relaxed),
             ),
         ];
         for (name, help, v) in gauges {

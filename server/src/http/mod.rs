@@ -330,9 +330,31 @@ static NEXT_ID: AtomicU64 = AtomicU64::new(1);
 /// Longest client-supplied `x-request-id` that is kept.
 pub const MAX_REQUEST_ID: usize = 128;
 
+/// This process's tag in the ids it makes ([`request_id`]): 8 hex digits hashed from the host
+/// name, the process id and the start time, so replicas behind a load balancer (one host or
+/// many) never hand out the same id and a log line's id names one request of one replica.
+pub fn instance_tag() -> &'static str {
+    static TAG: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    TAG.get_or_init(|| {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .unwrap_or_default()
+            .hash(&mut h);
+        std::process::id().hash(&mut h);
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or_default()
+            .hash(&mut h);
+        format!("{:08x}", h.finish() as u32)
+    })
+}
+
 /// The client's `x-request-id` when it is 1..=[`MAX_REQUEST_ID`] characters of
 /// `[A-Za-z0-9._:-]` (what ids from proxies and tracing systems look like, and nothing that can
-/// break a log line or a header), else a new `r000001`-style id.
+/// break a log line or a header), else a new id, `r<instance>-<n>` (`r3f09a1c2-000001`: this
+/// process's [`instance_tag`], then a counter).
 pub fn request_id(req: &Request) -> String {
     req.headers()
         .get("x-request-id")
@@ -344,7 +366,7 @@ pub fn request_id(req: &Request) -> String {
                     .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b':' | b'-'))
         })
         .map(str::to_string)
-        .unwrap_or_else(|| format!("r{:06}", NEXT_ID.fetch_add(1, Ordering::Relaxed)))
+        .unwrap_or_else(|| format!("r{}-{:06}", instance_tag(), NEXT_ID.fetch_add(1, Ordering::Relaxed)))
 }
 
 /// Longest request URI answered (longer: 414).
@@ -580,7 +602,7 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServeError> {
     tracing::info!(
         addr = %local, workers = st.config.workers, threads = st.config.threads, queue = st.config.queue,
         models = %st.config.models_dir.display(), web = %st.config.web_dir.display(), segmenter = ?st.segmenter,
-        "listening"
+        instance = instance_tag(), "listening"
     );
     println!("freespace: listening on http://{local}");
     use std::io::Write as _;
@@ -597,4 +619,32 @@ pub async fn serve(config: ServeConfig) -> Result<(), ServeError> {
     let _ = tokio::task::spawn_blocking(move || pool_state.pool.shutdown()).await;
     tracing::info!("stopped");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with_id(id: Option<&str>) -> Request {
+        let mut b = axum::http::Request::builder().uri("/healthz");
+        if let Some(id) = id {
+            b = b.header("x-request-id", id);
+        }
+        b.body(axum::body::Body::empty()).expect("request")
+    }
+
+    #[test]
+    fn made_up_request_ids_carry_the_instance_tag_and_a_counter() {
+        let tag = instance_tag();
+        assert_eq!(tag.len(), 8);
+        assert!(tag.bytes().all(|b| b.is_ascii_hexdigit()), "{tag}");
+        let a = request_id(&with_id(None));
+        let b = request_id(&with_id(Some("bad id")));
+        let n = |id: &str| -> u64 {
+            let rest = id.strip_prefix(&format!("r{tag}-")).unwrap_or_else(|| panic!("{id} lacks r{tag}-"));
+            rest.parse().unwrap_or_else(|_| panic!("{id}: no counter"))
+        };
+        assert!(n(&b) > n(&a), "{a} then {b}");
+        assert_eq!(request_id(&with_id(Some("lb-7f:1.2"))), "lb-7f:1.2");
+    }
 }
