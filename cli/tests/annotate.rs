@@ -90,7 +90,8 @@ fn logs(tmp: &Path) -> Option<(PathBuf, PathBuf)> {
 /// `freespace label`'s masks of the frames as class ids (its PNGs are 0/255).
 fn label_masks(tmp: &Path, models: &Path) -> Vec<Vec<u8>> {
     let out = tmp.join("label");
-    let o = freespace(&["label", tmp.join("frames").to_str().unwrap(), "--out", out.to_str().unwrap(), "--models", models.to_str().unwrap()]);
+    // `annotate` takes the ROS 2 node's defaults: the realtime profile.
+    let o = freespace(&["label", tmp.join("frames").to_str().unwrap(), "--out", out.to_str().unwrap(), "--models", models.to_str().unwrap(), "--profile", "realtime"]);
     assert!(o.status.success(), "freespace label: {}", text(&o));
     (0..3).map(|i| image::open(out.join(format!("frame{i}.png"))).unwrap().into_luma8().into_raw().iter().map(|&v| (v > 127) as u8).collect()).collect()
 }
@@ -116,6 +117,7 @@ fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_fre
         ("/freespace/probability", "sensor_msgs/msg/Image"),
         ("/freespace/label_info", "vision_msgs/msg/LabelInfo"),
         ("/freespace/grid", "nav_msgs/msg/OccupancyGrid"),
+        ("/freespace/confidence", "sensor_msgs/msg/Image"),
     ] {
         assert_eq!(r["topics"][t]["type"], ty, "{name}: {}", r["topics"]);
     }
@@ -139,6 +141,24 @@ fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_fre
         }
         let prob = std::fs::read(p["file"].as_str().unwrap()).unwrap();
         assert!(prob.iter().zip(&got).all(|(&p, &c)| p == c * 255), "{name} frame {i}: probability is not the binary mask × 255");
+        // Confidence in each pixel's own class, same header and size as the mask.
+        let c = &r["confidences"][i];
+        for k in ["sec", "nanosec", "frame_id", "log_time", "width", "height", "encoding"] {
+            assert_eq!(c[k], m[k], "{name} frame {i}: confidence {k}");
+        }
+        let conf = std::fs::read(c["file"].as_str().unwrap()).unwrap();
+        assert_eq!(conf.len(), got.len(), "{name} frame {i}");
+    }
+    // With --points: one organized cloud per frame, the mask's size and header.
+    for (i, (pt, img)) in r["points"].as_array().unwrap().iter().zip(images).enumerate() {
+        for k in ["sec", "nanosec", "frame_id", "log_time"] {
+            assert_eq!(pt[k], img[k], "{name} frame {i}: points {k}");
+        }
+        assert_eq!((pt["width"].as_u64(), pt["height"].as_u64(), pt["point_step"].as_u64(), pt["row_step"].as_u64()), (Some(320), Some(240), Some(12), Some(3840)), "{name}: {pt}");
+        assert_eq!(pt["fields"], json!([["x", 0, 7, 1], ["y", 4, 7, 1], ["z", 8, 7, 1]]), "{name}: {pt}");
+        let nan = pt["nan"].as_u64().unwrap();
+        assert!(nan < pt["points"].as_u64().unwrap(), "{name} frame {i}: no point at all: {pt}");
+        assert_eq!(pt["is_dense"], nan == 0, "{name}: {pt}");
     }
     let info = r["label_info"].as_array().unwrap();
     assert_eq!(info.len(), 1, "{name}");
@@ -186,7 +206,13 @@ fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
     let annotate = |log: &Path, jobs: &str, camera_info: Option<&str>| {
         let tag = format!("{}-{}", log.extension().unwrap().to_string_lossy(), camera_info.map_or("none", |c| c.split('/').nth(2).unwrap_or("x")));
         let out = tmp.path().join(format!("annotated-{tag}.mcap"));
-        let mut args = vec!["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", models.to_str().unwrap(), "--jobs", jobs];
+        // The scenes' camera mount, known, so that each frame's ground is its own (an unknown
+        // mount is smoothed over frames, which `--jobs 1` does and `--jobs 2` cannot).
+        let (height, pitch) = (SceneParams::default().camera_height_m.to_string(), SceneParams::default().pitch_down_deg.to_string());
+        let mut args = vec!["annotate", log.to_str().unwrap(), "--out", out.to_str().unwrap(), "--image-topic", IMAGE, "--models", models.to_str().unwrap(), "--jobs", jobs, "--camera-height", &height, "--camera-pitch", &pitch];
+        if camera_info.is_none() {
+            args.push("--points");
+        }
         if let Some(c) = camera_info {
             args.extend(["--camera-info-topic", c]);
         }
@@ -194,6 +220,7 @@ fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
         let t = text(&o);
         assert!(o.status.success(), "freespace annotate {}: {t}", log.display());
         assert!(t.contains("3 frames annotated of 3") && t.contains("3 occupancy grids written, 0 frames without a grid"), "{t}");
+        assert!(t.contains("labelled with method auto, profile realtime") && t.contains("the ros 2 node's defaults"), "{t}");
         if let Some(c) = camera_info {
             assert!(t.contains(&format!("{c}: 3 camera info messages, 0 frames labelled with the default field of view")), "{t}");
         }
@@ -203,6 +230,7 @@ fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
     let with_info = check(&bag, &annotate(&bag, "2", Some(CAMERA_INFO)), &want, tmp.path(), missing.is_empty());
     let without = check(&mcap, &annotate(&mcap, "1", None), &want, tmp.path(), missing.is_empty());
     assert_eq!(grid_digests(&with_info), grid_digests(&without), "the camera's own CameraInfo changed the grids");
+    assert_eq!((with_info["points"].as_array().unwrap().len(), without["points"].as_array().unwrap().len()), (0, 3), "/freespace/points only with --points");
     // Half the focal length: another floor footprint, so other grids (the intrinsics are used).
     let wide = annotate(&mcap, "1", Some(WIDE_CAMERA_INFO));
     let rb = tmp.path().join("readback-wide");

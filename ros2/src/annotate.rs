@@ -24,9 +24,9 @@ use serde_bytes::ByteBuf;
 
 use crate::convert::{self, InputError};
 use crate::msg::{self, CompressedImage, Header, Image, Time};
-use crate::node::{check_params, grid_for, NodeConfig, THRESHOLD};
+use crate::node::{check_params, NodeConfig, THRESHOLD};
 use crate::params::Params;
-use crate::process::{output_images, Engine};
+use crate::process::{frame_outputs, parameter_mount, Engine, GroundState, MountInfo};
 
 /// What to annotate and how.
 #[derive(Debug, Clone)]
@@ -155,6 +155,10 @@ pub struct AnnotateReport {
     pub grids: u64,
     /// Annotated frames without a grid (the projection failed; the mask is still written).
     pub grid_failed: u64,
+    /// Other counted problems of annotated frames (a decimation that does not divide the image).
+    pub frame_notes: u64,
+    /// What labelled the frames (the segmenter, or the labeller's models and profile).
+    pub engine: String,
     /// `CameraInfo` messages read on the camera-info topic.
     pub camera_info: u64,
     /// Frames labelled with the default field of view although a camera-info topic was given:
@@ -264,6 +268,8 @@ struct Job {
 struct Encoded {
     outs: Vec<(Out, Vec<u8>)>,
     grid_error: Option<String>,
+    /// Other counted problems of the frame (a decimation that does not divide the image).
+    notes: Vec<String>,
 }
 
 /// A worker's answer: the encoded outputs or why labelling failed.
@@ -282,6 +288,8 @@ enum Outcome {
 #[derive(Clone, Copy, Debug)]
 enum Out {
     Mask,
+    Confidence,
+    Points,
     Probability,
     Grid,
     Overlay,
@@ -327,6 +335,14 @@ pub mod schemas {
         )
     }
 
+    /// `sensor_msgs/msg/PointCloud2`.
+    pub fn point_cloud2() -> String {
+        format!(
+            "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n{SEP}{HEADER}{SEP}{TIME}{SEP}\
+             MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\nuint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count\n"
+        )
+    }
+
     /// `vision_msgs/msg/LabelInfo`.
     pub fn label_info() -> String {
         format!(
@@ -337,6 +353,8 @@ pub mod schemas {
 
 struct Channels {
     mask: ChannelId,
+    confidence: ChannelId,
+    points: Option<ChannelId>,
     probability: ChannelId,
     label_info: ChannelId,
     grid: Option<ChannelId>,
@@ -370,7 +388,8 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
     let (job_tx, job_rx) = mpsc::sync_channel::<Job>(2 * jobs);
     let job_rx = std::sync::Arc::new(std::sync::Mutex::new(job_rx));
     let (done_tx, done_rx) = mpsc::channel::<Done>();
-    let (load_tx, load_rx) = mpsc::channel::<Result<(), String>>();
+    let (load_tx, load_rx) = mpsc::channel::<Result<String, String>>();
+    let mount = parameter_mount(p).map_err(|e| AnnotateError::Params(format!("{e:#}")))?;
     let mut handles = Vec::new();
     for i in 0..jobs {
         let (job_rx, done_tx, load_tx, params) = (job_rx.clone(), done_tx.clone(), load_tx.clone(), p.clone());
@@ -382,7 +401,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                 let quiet = |_: String| {};
                 let mut engine = match Engine::load(&params, if i == 0 { &log } else { &quiet }) {
                     Ok(e) => {
-                        let _ = load_tx.send(Ok(()));
+                        let _ = load_tx.send(Ok(e.describe(&params)));
                         e
                     }
                     Err(e) => {
@@ -391,6 +410,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                     }
                 };
                 drop(load_tx);
+                let mut ground = GroundState::default();
                 loop {
                     let job = match job_rx.lock() {
                         Ok(rx) => rx.recv(),
@@ -400,21 +420,27 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
                     // Labelling and encoding both inside: a panic costs one frame, not the worker.
                     let res = catch_unwind(AssertUnwindSafe(|| -> Result<Encoded, String> {
                         let l = engine.run(&job.rgb, job.depth.as_ref(), job.camera.as_ref()).map_err(|e| format!("{e:#}"))?;
-                        let imgs = output_images(&job.header, &l.mask, l.probability.as_deref(), overlay.then_some(&job.rgb));
-                        let mut outs = vec![(Out::Mask, to_cdr(&imgs.mask)?), (Out::Probability, to_cdr(&imgs.probability)?)];
-                        let mut grid_error = None;
-                        if params.grid {
-                            // As the node: a frame without a grid still has its mask.
-                            match catch_unwind(AssertUnwindSafe(|| grid_for(&params, &l.mask, l.labelled.as_ref(), job.camera.as_ref()))) {
-                                Ok(Ok(g)) => outs.push((Out::Grid, to_cdr(&convert::grid_msg(&job.header, &g))?)),
-                                Ok(Err(e)) => grid_error = Some(format!("{e:#}")),
-                                Err(_) => grid_error = Some("the grid projection panicked".into()),
-                            }
+                        let mount = MountInfo { mount, base_frame: None };
+                        // One worker smooths the fitted planes of an unknown mount over the frames
+                        // in order, as the node's single worker does; with several, each frame
+                        // stands alone so that the output does not depend on scheduling.
+                        let mut fresh = GroundState::default();
+                        let state = if jobs == 1 { &mut ground } else { &mut fresh };
+                        let o = frame_outputs(&params, &job.header, &l, overlay.then_some(&job.rgb), job.depth.as_ref(), job.camera.as_ref(), &mount, state);
+                        let mut outs = vec![(Out::Mask, to_cdr(&o.layer.mask)?), (Out::Confidence, to_cdr(&o.layer.confidence)?)];
+                        if let Some(c) = &o.layer.points {
+                            outs.push((Out::Points, to_cdr(c)?));
                         }
-                        if let Some(o) = &imgs.overlay {
-                            outs.push((Out::Overlay, to_cdr(o)?));
+                        outs.push((Out::Probability, to_cdr(&o.probability)?));
+                        if let Some(g) = &o.grid {
+                            outs.push((Out::Grid, to_cdr(g)?));
                         }
-                        Ok(Encoded { outs, grid_error })
+                        let grid_error = o.notes.iter().find(|n| n.kind == "grid_failed").map(|n| n.message.clone());
+                        let notes = o.notes.iter().filter(|n| n.kind != "grid_failed").map(|n| n.message.clone()).collect();
+                        if let Some(ov) = &o.overlay {
+                            outs.push((Out::Overlay, to_cdr(ov)?));
+                        }
+                        Ok(Encoded { outs, grid_error, notes })
                     }));
                     let out = res.unwrap_or_else(|_| Err("the pipeline panicked".into()));
                     if done_tx.send((job.seq, out)).is_err() {
@@ -427,9 +453,10 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
     }
     drop(done_tx);
     drop(load_tx);
+    let mut engine_name = String::new();
     for _ in 0..jobs {
         match load_rx.recv() {
-            Ok(Ok(())) => {}
+            Ok(Ok(d)) => engine_name = d,
             Ok(Err(e)) => {
                 drop(job_tx);
                 for h in handles {
@@ -446,6 +473,8 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
     let image_schema = schemas::image();
     let mut channels = Channels {
         mask: out.channel(&names.mask, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?,
+        confidence: out.channel(&names.confidence, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?,
+        points: None,
         probability: out.channel(&names.probability, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?,
         label_info: out.channel(&names.label_info, "vision_msgs/msg/LabelInfo", "ros2msg", schemas::label_info().as_bytes(), "cdr", &empty)?,
         grid: None,
@@ -453,6 +482,9 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
     };
     if p.grid {
         channels.grid = Some(out.channel(&names.grid, "nav_msgs/msg/OccupancyGrid", "ros2msg", schemas::occupancy_grid().as_bytes(), "cdr", &empty)?);
+    }
+    if p.points {
+        channels.points = Some(out.channel(&names.points, "sensor_msgs/msg/PointCloud2", "ros2msg", schemas::point_cloud2().as_bytes(), "cdr", &empty)?);
     }
     if p.overlay {
         channels.overlay = Some(out.channel(&names.overlay, "sensor_msgs/msg/Image", "ros2msg", image_schema.as_bytes(), "cdr", &empty)?);
@@ -469,7 +501,7 @@ pub fn annotate(cfg: &AnnotateConfig, progress: &mut dyn FnMut(&AnnotateProgress
         next_seq: 0,
         in_flight: 0,
         label_info_written: false,
-        report: AnnotateReport::default(),
+        report: AnnotateReport { engine: engine_name, ..AnnotateReport::default() },
         params: p.clone(),
         image_topic: String::new(),
         depth_topic: p.depth_topic.clone(),
@@ -619,6 +651,11 @@ impl Annotator<'_> {
                             for (kind, data) in enc.outs {
                                 let c = match kind {
                                     Out::Mask => self.channels.mask,
+                                    Out::Confidence => self.channels.confidence,
+                                    Out::Points => match self.channels.points {
+                                        Some(c) => c,
+                                        None => continue,
+                                    },
                                     Out::Probability => self.channels.probability,
                                     Out::Grid => match self.channels.grid {
                                         Some(c) => c,
@@ -633,6 +670,10 @@ impl Annotator<'_> {
                                 self.report.grids += matches!(kind, Out::Grid) as u64;
                             }
                             self.report.annotated += 1;
+                            for n in enc.notes {
+                                self.report.frame_notes += 1;
+                                self.problem(format!("a frame of {}: {n}", self.path.display()));
+                            }
                             if let Some(e) = enc.grid_error {
                                 self.report.grid_failed += 1;
                                 self.problem(format!("no grid for a frame of {}: {e}", self.path.display()));

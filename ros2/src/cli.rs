@@ -85,13 +85,43 @@ pub struct Ros2Args {
     /// Grid extent across, centred on the optical axis, metres [default: 4].
     #[arg(long)]
     pub grid_width: Option<f32>,
-    /// Camera height above the floor, metres: scales monocular depth's plane, and is the floor
-    /// when no plane was fitted [default: 0.6].
+    /// Camera height above the floor, metres: with --camera-pitch / --camera-roll the mount
+    /// when there is no TF (any of the three makes it known) [default: 0.6 assumed].
     #[arg(long)]
     pub camera_height: Option<f32>,
-    /// Downward camera pitch, degrees, used when no plane was fitted [default: 0].
+    /// Downward pitch of the optical axis, degrees [default: 0 assumed].
     #[arg(long)]
     pub camera_pitch: Option<f32>,
+    /// Camera roll about the optical axis, degrees, positive with the image's right side down.
+    #[arg(long)]
+    pub camera_roll: Option<f32>,
+    /// Read the camera's mount from /tf_static (true|false).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub tf: Option<bool>,
+    /// The robot's base frame on the floor (for the mount and ~/grid_base).
+    #[arg(long)]
+    pub base_frame: Option<String>,
+    /// The camera's TF frame (default: the image's frame_id).
+    #[arg(long)]
+    pub camera_frame: Option<String>,
+    /// Largest angle between a fitted floor and a known mount's, degrees.
+    #[arg(long)]
+    pub plane_tolerance_deg: Option<f64>,
+    /// Publish ~/points (true|false).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub points: Option<bool>,
+    /// Keep one pixel in N x N for ~/mask, ~/confidence and ~/points.
+    #[arg(long)]
+    pub decimation: Option<usize>,
+    /// Points beyond this range are NaN, metres.
+    #[arg(long)]
+    pub max_range: Option<f32>,
+    /// /diagnostics WARNs when the published rate falls below this, Hz (0: off).
+    #[arg(long)]
+    pub min_rate_hz: Option<f64>,
+    /// /diagnostics WARNs when the median latency exceeds this, ms (0: off).
+    #[arg(long)]
+    pub max_latency_ms: Option<f64>,
     /// Seconds between /diagnostics messages, 0 = none [default: 1].
     #[arg(long)]
     pub diagnostics_period_s: Option<f64>,
@@ -153,8 +183,8 @@ impl Ros2Args {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { p.$f = Some(v.clone()); } )* };
         }
         set!(namespace, image_topic, compressed, sync_tolerance_ms, method, workers, reliable, overlay, max_pixels, stats_period_s, work_size, no_flip, threads);
-        set!(grid, grid_resolution, grid_length, grid_width, camera_height, camera_pitch, diagnostics_period_s, profile);
-        set_opt!(depth_topic, camera_info_topic, metrics_port, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
+        set!(grid, grid_resolution, grid_length, grid_width, diagnostics_period_s, profile, tf, base_frame, plane_tolerance_deg, points, decimation, max_range, min_rate_hz, max_latency_ms);
+        set_opt!(camera_height, camera_pitch, camera_roll, camera_frame, depth_topic, camera_info_topic, metrics_port, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
         if p.workers == 0 {
             anyhow::bail!("workers must be at least 1");
         }

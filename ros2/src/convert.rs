@@ -8,7 +8,7 @@ use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
 use serde_bytes::ByteBuf;
 use thiserror::Error;
 
-use crate::msg::{CameraInfo, CompressedImage, Header, Image, MapMetaData, OccupancyGrid, Point, Pose, Quaternion};
+use crate::msg::{CameraInfo, CompressedImage, Header, Image, MapMetaData, OccupancyGrid, Point, PointCloud2, PointField, Pose, Quaternion};
 
 /// Smallest accepted image side, pixels (as the HTTP server).
 pub const MIN_SIDE: usize = 16;
@@ -228,6 +228,16 @@ pub fn overlay_msg(header: &Header, rgb: &RgbImage, mask: &Mask) -> Image {
 pub fn grid_msg(header: &Header, grid: &GroundGrid) -> OccupancyGrid {
     let o = grid.origin_in_camera();
     let q = grid.frame.quaternion();
+    grid_with_origin(header, grid, [o[0] as f64, o[1] as f64, o[2] as f64], [q[0] as f64, q[1] as f64, q[2] as f64, q[3] as f64])
+}
+
+/// `~/grid_base`: a grid lying in the frame `header.frame_id` names itself (the base frame):
+/// `info.origin` is cell (0, 0)'s corner in that frame, axes aligned (identity orientation).
+pub fn grid_msg_in(header: &Header, grid: &GroundGrid) -> OccupancyGrid {
+    grid_with_origin(header, grid, [grid.corner[0] as f64, grid.corner[1] as f64, 0.0], [0.0, 0.0, 0.0, 1.0])
+}
+
+fn grid_with_origin(header: &Header, grid: &GroundGrid, o: [f64; 3], q: [f64; 4]) -> OccupancyGrid {
     OccupancyGrid {
         header: header.clone(),
         info: MapMetaData {
@@ -235,12 +245,35 @@ pub fn grid_msg(header: &Header, grid: &GroundGrid) -> OccupancyGrid {
             resolution: grid.resolution_m,
             width: grid.columns as u32,
             height: grid.rows as u32,
-            origin: Pose {
-                position: Point { x: o[0] as f64, y: o[1] as f64, z: o[2] as f64 },
-                orientation: Quaternion { x: q[0] as f64, y: q[1] as f64, z: q[2] as f64, w: q[3] as f64 },
-            },
+            origin: Pose { position: Point { x: o[0], y: o[1], z: o[2] }, orientation: Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] } },
         },
         data: grid.cells.clone(),
+    }
+}
+
+/// An organized `PointCloud2` of `width × height` points (row-major `[x, y, z]`, metres): float32
+/// x, y, z at offsets 0, 4, 8 (little-endian), `point_step` 12, `is_dense` false when a point is
+/// NaN.
+pub fn cloud_msg(header: &Header, width: usize, height: usize, points: &[[f32; 3]]) -> PointCloud2 {
+    let mut data = Vec::with_capacity(points.len() * 12);
+    let mut dense = true;
+    for p in points {
+        dense &= p.iter().all(|v| v.is_finite());
+        for v in p {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let field = |name: &str, offset: u32| PointField { name: name.into(), offset, datatype: PointField::FLOAT32, count: 1 };
+    PointCloud2 {
+        header: header.clone(),
+        height: height as u32,
+        width: width as u32,
+        fields: vec![field("x", 0), field("y", 4), field("z", 8)],
+        is_bigendian: false,
+        point_step: 12,
+        row_step: 12 * width as u32,
+        data: ByteBuf::from(data),
+        is_dense: dense,
     }
 }
 

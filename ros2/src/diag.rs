@@ -18,24 +18,60 @@ pub const OK: u8 = 0;
 /// `DiagnosticStatus.level` WARN.
 pub const WARN: u8 = 1;
 
-/// The status of the node since `previous` (the last period's counters): WARN when frames were
-/// dropped or rejected in between, else OK; the values are the running totals and latencies.
-pub fn status(node: &str, now: &Snapshot, previous: &Snapshot, period_s: f64) -> DiagnosticStatus {
-    let dropped = (now.dropped_busy + now.dropped_unpaired)
-        .saturating_sub(previous.dropped_busy + previous.dropped_unpaired);
-    let warned = now
-        .warnings_total()
-        .saturating_sub(previous.warnings_total());
+/// What `/diagnostics` holds the node to, and names.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Health {
+    /// WARN when the published rate falls below this while the camera delivers at least as much,
+    /// Hz (0: off).
+    pub min_rate_hz: f64,
+    /// WARN when the median receipt-to-publish latency of the recent frames exceeds this, ms
+    /// (0: off).
+    pub max_latency_ms: f64,
+    /// What labels the frames (the segmenter, or the labeller's models).
+    pub engine: String,
+}
+
+/// The status of the node since `previous` (the last period's counters). WARN when frames were
+/// rejected or failed in between, when the published rate fell below `health.min_rate_hz`
+/// while the camera delivered at least that, or when the median latency exceeds
+/// `health.max_latency_ms`; else OK. Frames replaced by a newer one while every worker was busy
+/// are the designed behaviour (the node labels the freshest frame), reported but not a warning.
+pub fn status(node: &str, now: &Snapshot, previous: &Snapshot, period_s: f64, health: &Health) -> DiagnosticStatus {
+    let replaced = now.dropped_busy.saturating_sub(previous.dropped_busy);
+    let unpaired = now.dropped_unpaired.saturating_sub(previous.dropped_unpaired);
+    let warned = now.warnings_total().saturating_sub(previous.warnings_total());
     let processed = now.processed.saturating_sub(previous.processed);
-    let (level, message) = if dropped > 0 || warned > 0 {
-        (WARN, format!("{dropped} frames dropped and {warned} rejected or failed in the last {period_s:.1} s ({processed} processed)"))
+    let period = period_s.max(1e-3);
+    let received_hz = now.received.saturating_sub(previous.received) as f64 / period;
+    let published_hz = now.published.saturating_sub(previous.published) as f64 / period;
+    let mut problems = Vec::new();
+    if warned > 0 {
+        let kinds: Vec<String> = now
+            .warnings
+            .iter()
+            .filter_map(|(k, v)| {
+                let d = v.saturating_sub(previous.warnings_of(k));
+                (d > 0).then(|| format!("{k} {d}"))
+            })
+            .collect();
+        problems.push(format!("{warned} rejected or failed ({})", kinds.join(", ")));
+    }
+    if health.min_rate_hz > 0.0 && received_hz >= health.min_rate_hz && published_hz < health.min_rate_hz {
+        problems.push(format!("published {published_hz:.2} Hz, below min_rate_hz {} (camera {received_hz:.1} Hz)", health.min_rate_hz));
+    }
+    if let Some(p50) = now.latency_p50_ms.filter(|&l| health.max_latency_ms > 0.0 && l > health.max_latency_ms) {
+        problems.push(format!("median latency {p50:.0} ms, above max_latency_ms {}", health.max_latency_ms));
+    }
+    let tail = format!(
+        "{processed} processed, {published_hz:.2} Hz published from {received_hz:.1} Hz received, {replaced} replaced by newer frames{} in the last {period_s:.1} s",
+        if unpaired > 0 { format!(", {unpaired} without a depth match") } else { String::new() }
+    );
+    let (level, message) = if !problems.is_empty() {
+        (WARN, format!("{}; {tail}", problems.join("; ")))
     } else if now.received == 0 {
         (OK, "waiting for images".to_string())
     } else {
-        (
-            OK,
-            format!("{processed} frames processed in the last {period_s:.1} s"),
-        )
+        (OK, tail)
     };
     let mut values: Vec<KeyValue> = Vec::new();
     let mut kv = |k: &str, v: String| {
@@ -44,12 +80,17 @@ pub fn status(node: &str, now: &Snapshot, previous: &Snapshot, period_s: f64) ->
             value: v,
         })
     };
+    kv("engine", health.engine.clone());
+    kv("mount", now.mount.clone().unwrap_or_else(|| "parameters".into()));
+    kv("rate.received_hz", format!("{received_hz:.2}"));
+    kv("rate.published_hz", format!("{published_hz:.2}"));
     kv("received", now.received.to_string());
     kv("depth_received", now.depth_received.to_string());
     kv("camera_info_received", now.camera_info_received.to_string());
     kv("processed", now.processed.to_string());
     kv("published", now.published.to_string());
     kv("grids_published", now.grids_published.to_string());
+    kv("clouds_published", now.clouds_published.to_string());
     kv("dropped_busy", now.dropped_busy.to_string());
     kv("dropped_no_depth_match", now.dropped_unpaired.to_string());
     kv("warnings", now.warnings_total().to_string());
@@ -58,6 +99,9 @@ pub fn status(node: &str, now: &Snapshot, previous: &Snapshot, period_s: f64) ->
     }
     for (k, v) in &now.planes {
         kv(&format!("grid_plane.{k}"), v.to_string());
+    }
+    for (k, v) in &now.decisions {
+        kv(&format!("plane.{k}"), v.to_string());
     }
     for (stage, l) in &now.stages {
         kv(
@@ -214,36 +258,59 @@ mod tests {
     }
 
     #[test]
-    fn warn_when_frames_were_dropped_or_rejected_in_the_period() {
+    fn warn_on_rejected_frames_a_low_rate_or_a_high_latency_not_on_replaced_frames() {
+        let h = Health { min_rate_hz: 1.0, max_latency_ms: 500.0, engine: "method model: segmenter x (257x257, float)".into() };
         let s = Stats::default();
         let first = s.snapshot();
-        let st = status("/freespace", &first, &Snapshot::default(), 1.0);
+        let st = status("/freespace", &first, &Snapshot::default(), 1.0, &h);
         assert_eq!((st.level, st.message.as_str()), (OK, "waiting for images"));
-        Stats::inc(&s.received);
-        Stats::inc(&s.processed);
+        let v = |st: &DiagnosticStatus, k: &str| st.values.iter().find(|kv| kv.key == k).map(|kv| kv.value.clone());
+        assert_eq!(v(&st, "engine").as_deref(), Some("method model: segmenter x (257x257, float)"));
+        assert_eq!(v(&st, "mount").as_deref(), Some("parameters"));
+        // A 30 Hz camera, 5 frames labelled and published, 25 replaced by newer ones: by design.
+        for _ in 0..30 {
+            Stats::inc(&s.received);
+        }
+        for _ in 0..5 {
+            Stats::inc(&s.processed);
+            Stats::inc(&s.published);
+        }
+        for _ in 0..25 {
+            Stats::inc(&s.dropped_busy);
+        }
         s.stage("total", 80.0);
         let second = s.snapshot();
-        let st = status("/freespace", &second, &first, 1.0);
-        assert_eq!(st.level, OK);
-        assert!(st.name.starts_with("/freespace"));
-        let v = |st: &DiagnosticStatus, k: &str| {
-            st.values
-                .iter()
-                .find(|kv| kv.key == k)
-                .map(|kv| kv.value.clone())
-        };
-        assert_eq!(v(&st, "received").as_deref(), Some("1"));
+        let st = status("/freespace", &second, &first, 1.0, &h);
+        assert_eq!(st.level, OK, "{}", st.message);
+        assert!(st.message.contains("25 replaced by newer frames") && st.message.contains("5.00 Hz published"), "{}", st.message);
         assert_eq!(v(&st, "latency.total.p50_ms").as_deref(), Some("80.0"));
-        Stats::inc(&s.dropped_busy);
+        assert_eq!(v(&st, "rate.published_hz").as_deref(), Some("5.00"));
+        // The camera delivers 30 Hz but nothing is published: below min_rate_hz.
+        for _ in 0..30 {
+            Stats::inc(&s.received);
+        }
         let third = s.snapshot();
-        assert_eq!(status("/freespace", &third, &second, 1.0).level, WARN);
-        // Nothing new since: OK again.
-        assert_eq!(status("/freespace", &s.snapshot(), &third, 1.0).level, OK);
+        let st = status("/freespace", &third, &second, 1.0, &h);
+        assert_eq!(st.level, WARN);
+        assert!(st.message.contains("below min_rate_hz 1"), "{}", st.message);
+        // A slow camera (0.5 Hz) is not the node's fault.
+        Stats::inc(&s.received);
+        Stats::inc(&s.published);
+        let fourth = s.snapshot();
+        assert_eq!(status("/freespace", &fourth, &third, 2.0, &h).level, OK);
+        // A rejected frame.
         s.warn("bad_encoding");
-        let st = status("/freespace", &s.snapshot(), &third, 1.0);
-        assert_eq!(
-            (st.level, v(&st, "warnings.bad_encoding").as_deref()),
-            (WARN, Some("1"))
-        );
+        let st = status("/freespace", &s.snapshot(), &fourth, 1.0, &h);
+        assert_eq!((st.level, v(&st, "warnings.bad_encoding").as_deref()), (WARN, Some("1")));
+        assert!(st.message.contains("bad_encoding 1"), "{}", st.message);
+        // The median latency above max_latency_ms.
+        for _ in 0..5 {
+            s.stage("total", 900.0);
+        }
+        let fifth = s.snapshot();
+        let st = status("/freespace", &fifth, &fifth, 1.0, &h);
+        assert_eq!(st.level, WARN);
+        assert!(st.message.contains("above max_latency_ms 500"), "{}", st.message);
+        assert_eq!(status("/freespace", &fifth, &fifth, 1.0, &Health { max_latency_ms: 0.0, ..h.clone() }).level, OK);
     }
 }

@@ -18,3 +18,4 @@ pub mod params;
 pub mod process;
 pub mod slot;
 pub mod stats;
+pub mod tf;

@@ -100,6 +100,10 @@ pub mod types {
     pub const OCCUPANCY_GRID: (&str, &str) = ("nav_msgs", "OccupancyGrid");
     /// `diagnostic_msgs/DiagnosticArray`.
     pub const DIAGNOSTIC_ARRAY: (&str, &str) = ("diagnostic_msgs", "DiagnosticArray");
+    /// `sensor_msgs/PointCloud2`.
+    pub const POINT_CLOUD2: (&str, &str) = ("sensor_msgs", "PointCloud2");
+    /// `tf2_msgs/TFMessage`.
+    pub const TF_MESSAGE: (&str, &str) = ("tf2_msgs", "TFMessage");
 }
 
 /// The mask's classes: 0 not free, 1 free.
@@ -246,4 +250,83 @@ pub struct DiagnosticArray {
     pub header: Header,
     /// One status per task.
     pub status: Vec<DiagnosticStatus>,
+}
+
+/// `sensor_msgs/PointField`: one field of a [`PointCloud2`] point.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct PointField {
+    /// Field name (`x`, `y`, `z`).
+    pub name: String,
+    /// Byte offset within a point.
+    pub offset: u32,
+    /// [`PointField::FLOAT32`], …
+    pub datatype: u8,
+    /// Elements in the field.
+    pub count: u32,
+}
+
+impl PointField {
+    /// `sensor_msgs/PointField.FLOAT32`.
+    pub const FLOAT32: u8 = 7;
+}
+
+/// `sensor_msgs/PointCloud2`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PointCloud2 {
+    /// Stamp and frame (the input image's).
+    pub header: Header,
+    /// Rows (the image's, for an organized cloud).
+    pub height: u32,
+    /// Columns.
+    pub width: u32,
+    /// Point layout.
+    pub fields: Vec<PointField>,
+    /// Byte order of the data.
+    pub is_bigendian: bool,
+    /// Bytes per point.
+    pub point_step: u32,
+    /// Bytes per row.
+    pub row_step: u32,
+    /// `row_step * height` bytes.
+    pub data: ByteBuf,
+    /// Whether every point is valid (false when some are NaN).
+    pub is_dense: bool,
+}
+
+/// `geometry_msgs/Vector3`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Vector3 {
+    /// x.
+    pub x: f64,
+    /// y.
+    pub y: f64,
+    /// z.
+    pub z: f64,
+}
+
+/// `geometry_msgs/Transform`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transform {
+    /// Translation, metres.
+    pub translation: Vector3,
+    /// Rotation.
+    pub rotation: Quaternion,
+}
+
+/// `geometry_msgs/TransformStamped`: `child_frame_id`'s pose in `header.frame_id`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TransformStamped {
+    /// Stamp and parent frame.
+    pub header: Header,
+    /// Child frame.
+    pub child_frame_id: String,
+    /// The child frame in the parent frame.
+    pub transform: Transform,
+}
+
+/// `tf2_msgs/TFMessage` (what `/tf` and `/tf_static` carry).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TFMessage {
+    /// Transforms.
+    pub transforms: Vec<TransformStamped>,
 }

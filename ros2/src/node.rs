@@ -17,8 +17,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use freespace_core::grid::{project_mask, CameraMount, GridParams, GroundFrame, GroundGrid, PlaneSource};
-use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
+use freespace_core::grid::{GridParams, GroundGrid};
+use freespace_core::image::{DepthMap, Intrinsics, Mask, RgbImage};
+use freespace_core::mount::{Mount, MountSource};
 use freespace_labeller::label::Labelled;
 use freespace_labeller::models;
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token, Waker};
@@ -28,12 +29,13 @@ use ros2_client::{Context, MessageTypeName, Name, Node, NodeName, NodeOptions, P
 
 use crate::convert::{self, InputError};
 use crate::diag::{self, MetricsServer};
-use crate::msg::{self, CameraInfo, CompressedImage, DiagnosticArray, Header, Image, LabelInfo, OccupancyGrid};
+use crate::msg::{self, CameraInfo, CompressedImage, DiagnosticArray, Header, Image, LabelInfo, OccupancyGrid, PointCloud2, TFMessage};
 use crate::names::{Remap, Resolver};
 use crate::params::{Params, NODE_NAME};
-use crate::process::{output_images, Engine, Labelling, OutputImages};
+use crate::process::{decision_name, frame_outputs, parameter_mount, source_name, Engine, FrameOutputs, GroundState, MountInfo};
 use crate::slot::LatestSlot;
 use crate::stats::{Snapshot, Stats};
+use crate::tf::TfTree;
 
 /// Depth frames kept for pairing.
 const DEPTH_HISTORY: usize = 16;
@@ -67,6 +69,10 @@ pub struct Topics {
     pub camera_info: Option<String>,
     /// `~/mask`.
     pub mask: String,
+    /// `~/confidence`.
+    pub confidence: String,
+    /// `~/points`.
+    pub points: String,
     /// `~/probability`.
     pub probability: String,
     /// `~/label_info`.
@@ -75,6 +81,10 @@ pub struct Topics {
     pub overlay: String,
     /// `~/grid`.
     pub grid: String,
+    /// `~/grid_base`.
+    pub grid_base: String,
+    /// `/tf_static` (input, with `tf`).
+    pub tf_static: String,
     /// `/diagnostics`.
     pub diagnostics: String,
 }
@@ -96,10 +106,14 @@ impl NodeConfig {
             depth: p.depth_topic.as_deref().map(|d| r.topic(d)),
             camera_info: p.camera_info_topic.as_deref().map(|d| r.topic(d)),
             mask: r.topic("~/mask"),
+            confidence: r.topic("~/confidence"),
+            points: r.topic("~/points"),
             probability: r.topic("~/probability"),
             label_info: r.topic("~/label_info"),
             overlay: r.topic("~/overlay"),
             grid: r.topic("~/grid"),
+            grid_base: r.topic("~/grid_base"),
+            tf_static: r.topic("/tf_static"),
             diagnostics: r.topic("/diagnostics"),
         }
     }
@@ -124,12 +138,24 @@ pub fn check_params(p: &Params) -> Result<()> {
     }
     if p.grid {
         grid_params(p).size().context("grid parameters")?;
-        if !(p.camera_height.is_finite() && p.camera_height > 0.0) {
-            bail!("camera_height must be a positive number of metres, got {}", p.camera_height);
+    }
+    parameter_mount(p).context("camera_height / camera_pitch / camera_roll")?;
+    if p.decimation == 0 {
+        bail!("decimation must be at least 1 (1: the input's resolution)");
+    }
+    if !(p.max_range.is_finite() && p.max_range > 0.0) {
+        bail!("max_range must be a positive number of metres, got {}", p.max_range);
+    }
+    if !(p.plane_tolerance_deg.is_finite() && p.plane_tolerance_deg >= 0.0) {
+        bail!("plane_tolerance_deg must be a non-negative number of degrees, got {}", p.plane_tolerance_deg);
+    }
+    for (name, v) in [("min_rate_hz", p.min_rate_hz), ("max_latency_ms", p.max_latency_ms)] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{name} must be a non-negative number (0: off), got {v}");
         }
-        if !p.camera_pitch.is_finite() {
-            bail!("camera_pitch must be a number of degrees, got {}", p.camera_pitch);
-        }
+    }
+    if p.base_frame.trim_start_matches('/').is_empty() {
+        bail!("base_frame must name a frame (e.g. base_footprint)");
     }
     Ok(())
 }
@@ -139,28 +165,12 @@ pub fn grid_params(p: &Params) -> GridParams {
     GridParams { resolution_m: p.grid_resolution, length_m: p.grid_length, width_m: p.grid_width, ..GridParams::default() }
 }
 
-/// The camera mount of the parameters (scale of monocular depth; floor when no plane).
-pub fn mount(p: &Params) -> CameraMount {
-    CameraMount { height_m: p.camera_height, pitch_down_deg: p.camera_pitch }
-}
-
-/// The `~/grid` of one labelled frame: `mask` projected onto the labeller's ground plane (from
-/// `labelled`, method auto) or, without one, onto the floor of [`mount`]. Intrinsics: those the
-/// labeller used, else `camera` (CameraInfo), else the labeller's default field of view. Depth
-/// (the labeller's) tells occluded cells from obstacles when the plane was fitted on it.
+/// The `~/grid` the node makes of a frame labelled first (its plane smoother has no history),
+/// with the parameters' mount: the node's own grid for any frame when the mount is known.
 pub fn grid_for(p: &Params, mask: &Mask, labelled: Option<&Labelled>, camera: Option<&Intrinsics>) -> Result<GroundGrid> {
-    let (w, h) = (mask.width(), mask.height());
-    let intrinsics = match (labelled, camera) {
-        (Some(l), _) => l.intrinsics.scaled(l.work_size.0, l.work_size.1, w, h),
-        (None, Some(k)) => *k,
-        (None, None) => Intrinsics::default_for(w, h),
-    };
-    let depth = labelled.and_then(|l| l.depth.as_ref());
-    let frame = GroundFrame::choose(labelled.and_then(|l| l.ground.as_ref()), depth.map(|d| d.scale()), &mount(p))
-        .ok_or_else(|| anyhow!("no ground frame: camera_height {} is not a positive height", p.camera_height))?;
-    // Depth of another scale than the plane's says nothing about occlusion.
-    let depth = depth.filter(|d| frame.source != PlaneSource::Mount || d.scale() == DepthScale::Metric);
-    Ok(project_mask(mask, &intrinsics, &frame, depth, &grid_params(p))?)
+    let mount = parameter_mount(p)?;
+    let g = GroundState::default().ground(p, mask, labelled, camera, &mount)?;
+    crate::process::camera_grid(p, mask, labelled, &g)
 }
 
 /// One frame for a worker.
@@ -170,19 +180,16 @@ struct Frame {
     depth: Option<DepthMap>,
     /// Intrinsics from CameraInfo at this frame's size.
     camera: Option<Intrinsics>,
+    /// The camera's mount when the frame arrived.
+    mount: MountInfo,
     received: Instant,
     /// When it was decoded and checked (put in the slot).
     decoded: Instant,
 }
 
-/// A worker's result.
+/// A worker's result: every message to publish.
 struct Output {
-    header: Header,
-    mask: Mask,
-    /// P(free) per pixel when the method gives one (the segmenter); else the mask as 0/1.
-    probability: Option<Vec<f32>>,
-    rgb: Option<RgbImage>,
-    grid: Option<GroundGrid>,
+    outs: FrameOutputs,
     received: Instant,
     /// When the worker finished.
     done: Instant,
@@ -276,6 +283,14 @@ fn output_qos() -> QosProfile {
         .history(History::KeepLast { depth: 1 })
 }
 
+/// `/tf_static` as tf2 subscribes it: reliable, transient local, keep last 100.
+fn tf_static_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 100 })
+}
+
 /// `~/label_info`: reliable, transient local (latched), keep last 1.
 fn latched_qos() -> QosProfile {
     output_qos().durability(Durability::TransientLocal)
@@ -283,38 +298,130 @@ fn latched_qos() -> QosProfile {
 
 struct Pubs {
     mask: Publisher<Image>,
+    confidence: Publisher<Image>,
+    points: Option<Publisher<PointCloud2>>,
     probability: Publisher<Image>,
     overlay: Option<Publisher<Image>>,
     grid: Option<Publisher<OccupancyGrid>>,
+    grid_base: Option<Publisher<OccupancyGrid>>,
     _label_info: Publisher<LabelInfo>,
 }
 
 impl Pubs {
+    /// Publishes one frame's outputs: the layer's three inputs first (mask, confidence, cloud:
+    /// an exact-time synchroniser waits for all three), then the grids, probability, overlay.
     fn publish(&self, out: Output, stats: &Stats) {
-        let rgb = if self.overlay.is_some() { out.rgb.as_ref() } else { None };
-        let OutputImages { mask, probability: prob, overlay } = output_images(&out.header, &out.mask, out.probability.as_deref(), rgb);
-        if self.mask.publish(mask).is_err() {
-            stats.warn("publish_failed");
-        } else {
-            Stats::inc(&stats.published);
-            stats.stage("publish", out.done.elapsed().as_secs_f64() * 1e3);
-            stats.latency(out.received.elapsed().as_secs_f64() * 1e3);
-        }
-        if let (Some(p), Some(g)) = (&self.grid, &out.grid) {
-            if p.publish(convert::grid_msg(&out.header, g)).is_err() {
+        let o = out.outs;
+        let sent = |ok: bool| {
+            if !ok {
                 stats.warn("publish_failed");
-            } else {
+            }
+            ok
+        };
+        if sent(self.mask.publish(o.layer.mask).is_ok()) {
+            Stats::inc(&stats.published);
+        }
+        sent(self.confidence.publish(o.layer.confidence).is_ok());
+        if let (Some(p), Some(c)) = (&self.points, o.layer.points) {
+            if sent(p.publish(c).is_ok()) {
+                Stats::inc(&stats.clouds_published);
+            }
+        }
+        stats.stage("publish", out.done.elapsed().as_secs_f64() * 1e3);
+        stats.latency(out.received.elapsed().as_secs_f64() * 1e3);
+        if let (Some(p), Some(g)) = (&self.grid, o.grid) {
+            if sent(p.publish(g).is_ok()) {
                 Stats::inc(&stats.grids_published);
             }
         }
-        if self.probability.publish(prob).is_err() {
-            stats.warn("publish_failed");
+        if let (Some(p), Some(g)) = (&self.grid_base, o.grid_base) {
+            sent(p.publish(g).is_ok());
         }
-        if let (Some(p), Some(m)) = (&self.overlay, overlay) {
-            if p.publish(m).is_err() {
-                stats.warn("publish_failed");
+        sent(self.probability.publish(o.probability).is_ok());
+        if let (Some(p), Some(m)) = (&self.overlay, o.overlay) {
+            sent(p.publish(m).is_ok());
+        }
+    }
+}
+
+/// The camera's mount in use: the parameters', replaced by `/tf_static`'s once it links the
+/// base frame with the camera's frame. A bad transform is a counted warning (`bad_transform`)
+/// and the parameters stay.
+struct MountState {
+    params: Mount,
+    use_tf: bool,
+    base_frame: String,
+    camera_frame: Option<String>,
+    tree: TfTree,
+    /// The last lookup: camera frame and its result.
+    cached: Option<(String, MountInfo)>,
+}
+
+impl MountState {
+    fn new(params: Mount, p: &Params) -> Self {
+        Self {
+            params,
+            use_tf: p.tf,
+            base_frame: p.base_frame.trim_start_matches('/').to_string(),
+            camera_frame: p.camera_frame.clone(),
+            tree: TfTree::default(),
+            cached: None,
+        }
+    }
+
+    fn params_info(&self) -> MountInfo {
+        MountInfo { mount: self.params, base_frame: None }
+    }
+
+    fn add(&mut self, m: &TFMessage, stats: &Stats) {
+        for t in &m.transforms {
+            if let Err(e) = self.tree.insert(t) {
+                let n = stats.warn("bad_transform");
+                if worth_logging(n) {
+                    log(format!("warning: /tf_static {} -> {}: {e}; left out, the mount parameters are used (bad_transform #{n})", t.header.frame_id, t.child_frame_id));
+                }
             }
         }
+        self.cached = None;
+    }
+
+    fn for_frame(&mut self, frame_id: &str, stats: &Stats) -> MountInfo {
+        if !self.use_tf || self.tree.is_empty() {
+            return self.params_info();
+        }
+        let cam = self.camera_frame.clone().unwrap_or_else(|| frame_id.to_string());
+        if let Some((c, info)) = &self.cached {
+            if *c == cam {
+                return info.clone();
+            }
+        }
+        let info = match self.tree.lookup(&self.base_frame, &cam) {
+            None => self.params_info(),
+            Some(t) => match Mount::from_transform(t) {
+                Ok(m) => {
+                    log(format!(
+                        "camera mount from /tf_static ({} -> {cam}): {:.3} m above the floor, pitched down {:.1} degrees, roll {:.1} degrees, {:.2} m ahead of and {:.2} m left of the base origin",
+                        self.base_frame,
+                        m.height_m(),
+                        m.pitch_down_deg(),
+                        m.roll_deg(),
+                        m.camera_in_base.translation_m[0],
+                        m.camera_in_base.translation_m[1]
+                    ));
+                    stats.set_mount(format!("tf {} -> {cam}: {:.3} m, pitch {:.1} deg, roll {:.1} deg", self.base_frame, m.height_m(), m.pitch_down_deg(), m.roll_deg()));
+                    MountInfo { mount: m, base_frame: Some(self.base_frame.clone()) }
+                }
+                Err(e) => {
+                    let n = stats.warn("bad_transform");
+                    if worth_logging(n) {
+                        log(format!("warning: /tf_static gives {} -> {cam}, but {e}; the mount parameters are used (bad_transform #{n})", self.base_frame));
+                    }
+                    self.params_info()
+                }
+            },
+        };
+        self.cached = Some((cam, info.clone()));
+        info
     }
 }
 
@@ -380,6 +487,7 @@ const IMAGE: Token = Token(1);
 const DEPTH: Token = Token(2);
 const WAKE: Token = Token(3);
 const CAMERA_INFO: Token = Token(4);
+const TF: Token = Token(5);
 
 /// Runs the node until `stop` is set: loads one engine per worker, creates the topics, then
 /// receives, labels and publishes; on stop, finishes the frames in flight, publishes them and
@@ -395,7 +503,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     let mut poll = Poll::new().context("mio poll")?;
     let waker = Arc::new(Waker::new(poll.registry(), WAKE).context("mio waker")?);
     let (out_tx, out_rx) = mpsc::channel::<Output>();
-    let (load_tx, load_rx) = mpsc::channel::<Result<()>>();
+    let (load_tx, load_rx) = mpsc::channel::<Result<String>>();
     let mut handles = Vec::new();
     for i in 0..workers {
         let (slot, out_tx, load_tx, waker, stats, cfg) = (slot.clone(), out_tx.clone(), load_tx.clone(), waker.clone(), stats.clone(), config.clone());
@@ -405,7 +513,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
             let quiet = |_: String| {};
             let mut engine = match Engine::load(&cfg.params, if i == 0 { &log } else { &quiet }) {
                 Ok(e) => {
-                    let _ = load_tx.send(Ok(()));
+                    let _ = load_tx.send(Ok(e.describe(&params)));
                     e
                 }
                 Err(e) => {
@@ -413,58 +521,57 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                     return;
                 }
             };
+            let mut ground = GroundState::default();
             while let Some(f) = slot.take() {
                 stats.stage("wait", f.decoded.elapsed().as_secs_f64() * 1e3);
                 let t0 = Instant::now();
                 let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f.rgb, f.depth.as_ref(), f.camera.as_ref())));
                 match res {
-                    Ok(Ok(Labelling { mask, probability, labelled })) => {
+                    Ok(Ok(l)) => {
                         Stats::inc(&stats.processed);
                         stats.stage("label", t0.elapsed().as_secs_f64() * 1e3);
-                        if let Some(t) = labelled.as_ref().map(|l| l.timings) {
+                        if let Some(t) = l.labelled.as_ref().map(|l| l.timings) {
                             for (stage, ms) in [("resize", t.resize_ms), ("depth", t.depth_ms), ("semantic", t.semantic_ms), ("features", t.features_ms), ("pipeline", t.pipeline_ms), ("upsample", t.upsample_ms)] {
                                 if ms > 0.0 {
                                     stats.stage(stage, ms);
                                 }
                             }
                         }
-                        let grid = if params.grid {
-                            let t0 = Instant::now();
-                            match catch_unwind(AssertUnwindSafe(|| grid_for(&params, &mask, labelled.as_ref(), f.camera.as_ref()))) {
-                                Ok(Ok(g)) => {
-                                    stats.stage("grid", t0.elapsed().as_secs_f64() * 1e3);
-                                    stats.plane(match g.frame.source {
-                                        PlaneSource::FittedMetric => "fitted_metric",
-                                        PlaneSource::FittedRelative => "fitted_relative",
-                                        PlaneSource::Mount => "mount",
-                                    });
-                                    Some(g)
-                                }
-                                Ok(Err(e)) => {
-                                    let n = stats.warn("grid_failed");
-                                    if worth_logging(n) {
-                                        log(format!("warning: no grid for frame {}.{:09} ({n} so far): {e:#}", f.header.stamp.sec, f.header.stamp.nanosec));
-                                    }
-                                    None
-                                }
-                                Err(_) => {
-                                    stats.warn("grid_failed");
-                                    None
-                                }
+                        let rgb = keep_rgb.then_some(&f.rgb);
+                        let outs = match catch_unwind(AssertUnwindSafe(|| frame_outputs(&params, &f.header, &l, rgb, f.depth.as_ref(), f.camera.as_ref(), &f.mount, &mut ground))) {
+                            Ok(o) => o,
+                            Err(_) => {
+                                let n = stats.warn("label_failed");
+                                log(format!("warning: building the outputs of frame {}.{:09} panicked ({n} so far); skipped", f.header.stamp.sec, f.header.stamp.nanosec));
+                                continue;
                             }
-                        } else {
-                            None
                         };
-                        let out = Output {
-                            header: f.header,
-                            mask,
-                            probability,
-                            rgb: keep_rgb.then_some(f.rgb),
-                            grid,
-                            received: f.received,
-                            done: Instant::now(),
-                        };
-                        if out_tx.send(out).is_err() {
+                        for (stage, ms) in &outs.stages {
+                            stats.stage(stage, *ms);
+                        }
+                        if let Some((source, decision)) = &outs.plane {
+                            stats.plane(source_name(*source));
+                            stats.decision(decision_name(decision));
+                        }
+                        for note in &outs.notes {
+                            let n = stats.warn(note.kind);
+                            if worth_logging(n) {
+                                log(format!("warning: frame {}.{:09}: {} ({} #{n})", f.header.stamp.sec, f.header.stamp.nanosec, note.message, note.kind));
+                            }
+                        }
+                        if let Some((_, freespace_core::mount::PlaneDecision::Rejected { angle_deg, height_ratio })) = &outs.plane {
+                            let n = stats.decisions_of("rejected");
+                            if worth_logging(n) {
+                                log(format!(
+                                    "frame {}.{:09}: the fitted floor is {angle_deg:.1} degrees{} from the camera mount's (tolerance {} degrees): the mount's floor is used (rejected #{n})",
+                                    f.header.stamp.sec,
+                                    f.header.stamp.nanosec,
+                                    height_ratio.map(|r| format!(", its camera height {:.0} % of the mount's,", r * 100.0)).unwrap_or_default(),
+                                    params.plane_tolerance_deg
+                                ));
+                            }
+                        }
+                        if out_tx.send(Output { outs, received: f.received, done: Instant::now() }).is_err() {
                             break;
                         }
                         let _ = waker.wake();
@@ -484,9 +591,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     drop(out_tx);
     drop(load_tx);
     let t0 = Instant::now();
+    let mut engine_name = String::new();
     for _ in 0..workers {
         match load_rx.recv() {
-            Ok(Ok(())) => {}
+            Ok(Ok(d)) => engine_name = d,
             Ok(Err(e)) => {
                 slot.close();
                 for h in handles {
@@ -497,7 +605,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
             Err(_) => bail!("a worker stopped while loading its models"),
         }
     }
-    log(format!("{workers} worker(s) loaded their models in {:.1} s", t0.elapsed().as_secs_f64()));
+    log(format!("{workers} worker(s) loaded their models in {:.1} s: {engine_name}", t0.elapsed().as_secs_f64()));
     let metrics = match p.metrics_port {
         Some(port) => {
             let m = MetricsServer::start(port, stats.clone(), workers);
@@ -546,6 +654,12 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         None => None,
     };
     let out_qos = output_qos();
+    let mut tf_sub: Option<Subscription<TFMessage>> = if p.tf {
+        let t = topic(&mut node, &topics.tf_static, msg::types::TF_MESSAGE, &tf_static_qos())?;
+        Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {}: {e:?}", topics.tf_static))?)
+    } else {
+        None
+    };
     let mk = |node: &mut Node, name: &str| -> Result<Publisher<Image>> {
         let t = topic(node, name, msg::types::IMAGE, &out_qos)?;
         node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {name}: {e:?}"))
@@ -557,16 +671,23 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     label_info
         .publish(msg::label_info(THRESHOLD))
         .map_err(|e| anyhow!("publishing {}: {e:?}", topics.label_info))?;
+    let grid_pub = |node: &mut Node, name: &str| -> Result<Publisher<OccupancyGrid>> {
+        let t = topic(node, name, msg::types::OCCUPANCY_GRID, &out_qos)?;
+        node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {name}: {e:?}"))
+    };
     let pubs = Pubs {
         mask: mk(&mut node, &topics.mask)?,
-        probability: mk(&mut node, &topics.probability)?,
-        overlay: if p.overlay { Some(mk(&mut node, &topics.overlay)?) } else { None },
-        grid: if p.grid {
-            let t = topic(&mut node, &topics.grid, msg::types::OCCUPANCY_GRID, &out_qos)?;
-            Some(node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {}: {e:?}", topics.grid))?)
+        confidence: mk(&mut node, &topics.confidence)?,
+        points: if p.points {
+            let t = topic(&mut node, &topics.points, msg::types::POINT_CLOUD2, &out_qos)?;
+            Some(node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {}: {e:?}", topics.points))?)
         } else {
             None
         },
+        probability: mk(&mut node, &topics.probability)?,
+        overlay: if p.overlay { Some(mk(&mut node, &topics.overlay)?) } else { None },
+        grid: if p.grid { Some(grid_pub(&mut node, &topics.grid)?) } else { None },
+        grid_base: if p.grid && p.tf { Some(grid_pub(&mut node, &topics.grid_base)?) } else { None },
         _label_info: label_info,
     };
     let diagnostics: Option<Publisher<DiagnosticArray>> = if p.diagnostics_period_s > 0.0 {
@@ -586,20 +707,49 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     if let Some(s) = info_sub.as_mut() {
         poll.registry().register(s, CAMERA_INFO, Interest::READABLE).context("registering the camera info reader")?;
     }
+    if let Some(s) = tf_sub.as_mut() {
+        poll.registry().register(s, TF, Interest::READABLE).context("registering the /tf_static reader")?;
+    }
     let fq_name = format!("{}{}{NODE_NAME}", resolver.namespace, if resolver.namespace == "/" { "" } else { "/" });
     log(format!(
-        "domain {}, node {fq_name}: {} ({}{}{}) -> {}, {}, {}{}{}{}",
+        "domain {}, node {fq_name}: {} ({}{}{}{}) -> {}, {}{}, {}, {}{}{}{}{}",
         config.domain_id,
         topics.image,
         if topics.compressed { "CompressedImage" } else { "Image" },
         topics.depth.as_deref().map(|d| format!(", depth {d}")).unwrap_or_default(),
         topics.camera_info.as_deref().map(|d| format!(", camera info {d}")).unwrap_or_default(),
+        if p.tf { format!(", mount from {} ({} -> camera frame)", topics.tf_static, p.base_frame) } else { String::new() },
         topics.mask,
+        topics.confidence,
+        if p.points { format!(", {}", topics.points) } else { String::new() },
         topics.probability,
         topics.label_info,
         if p.overlay { format!(", {}", topics.overlay) } else { String::new() },
         if p.grid { format!(", {}", topics.grid) } else { String::new() },
+        if p.grid && p.tf { format!(", {} (with a mount from TF)", topics.grid_base) } else { String::new() },
         if diagnostics.is_some() { format!(", {}", topics.diagnostics) } else { String::new() },
+    ));
+    let param_mount = parameter_mount(p)?;
+    log(format!(
+        "camera mount {}: {:.2} m above the floor, pitched down {:.1} degrees, roll {:.1} degrees{}; decimation {} ({}), max_range {} m",
+        match param_mount.source {
+            MountSource::Assumed => "assumed (no camera_height/camera_pitch/camera_roll given: fitted floors are smoothed over frames)",
+            _ => "from the parameters",
+        },
+        param_mount.height_m(),
+        param_mount.pitch_down_deg(),
+        param_mount.roll_deg(),
+        if p.tf { "; /tf_static replaces it once it has the camera frame" } else { "" },
+        p.decimation,
+        if p.decimation == 1 { "the input's resolution".to_string() } else { format!("1 pixel in {0}x{0}", p.decimation) },
+        p.max_range
+    ));
+    stats.set_mount(format!(
+        "{}: {:.3} m, pitch {:.1} deg, roll {:.1} deg",
+        if param_mount.source == MountSource::Assumed { "assumed" } else { "parameters" },
+        param_mount.height_m(),
+        param_mount.pitch_down_deg(),
+        param_mount.roll_deg()
     ));
     if topics.camera_info.is_none() {
         log(format!("no camera_info_topic: intrinsics from the default horizontal field of view ({} degrees)", Intrinsics::DEFAULT_HFOV_DEG));
@@ -610,11 +760,13 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
 
     let mut pairing = Pairing { tolerance_ns: (p.sync_tolerance_ms * 1e6) as i64, depths: VecDeque::new(), pending: None };
     let mut events = Events::with_capacity(16);
+    let health = diag::Health { min_rate_hz: p.min_rate_hz, max_latency_ms: p.max_latency_ms, engine: engine_name.clone() };
     let period = (p.stats_period_s > 0.0).then(|| Duration::from_secs_f64(p.stats_period_s));
     let mut last_stats = Instant::now();
     let diag_period = (p.diagnostics_period_s > 0.0).then(|| Duration::from_secs_f64(p.diagnostics_period_s));
     let mut last_diag = (Instant::now(), Snapshot::default());
     let mut camera_info: Option<CameraInfo> = None;
+    let mut mounts = MountState::new(param_mount, p);
     let mut closing = false;
     let warn = |e: &InputError, what: &str, stamp: &msg::Time| {
         let n = stats.warn(e.kind());
@@ -653,14 +805,16 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                             let r = convert::image_to_rgb(&m, p.max_pixels);
                             stats.stage("decode", received.elapsed().as_secs_f64() * 1e3);
                             match r {
-                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, received, decoded: Instant::now() }),
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, mount: mounts.params_info(), received, decoded: Instant::now() }),
                                 Err(e) => warn(&e, "image", &m.header.stamp),
                             }
                         }
                         Ok(None) => break,
                         Err(e) => {
-                            stats.warn("bad_message");
-                            log(format!("warning: an image message could not be read: {e:?}"));
+                            let n = stats.warn("bad_message");
+                            if worth_logging(n) {
+                                log(format!("warning: an image message could not be read (bad_message #{n}): {e:?}"));
+                            }
                             break;
                         }
                     }
@@ -673,14 +827,16 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                             let r = convert::compressed_to_rgb(&m, p.max_pixels);
                             stats.stage("decode", received.elapsed().as_secs_f64() * 1e3);
                             match r {
-                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, received, decoded: Instant::now() }),
+                                Ok(rgb) => frames.push(Frame { header: m.header, rgb, depth: None, camera: None, mount: mounts.params_info(), received, decoded: Instant::now() }),
                                 Err(e) => warn(&e, "compressed image", &m.header.stamp),
                             }
                         }
                         Ok(None) => break,
                         Err(e) => {
-                            stats.warn("bad_message");
-                            log(format!("warning: a compressed image message could not be read: {e:?}"));
+                            let n = stats.warn("bad_message");
+                            if worth_logging(n) {
+                                log(format!("warning: a compressed image message could not be read (bad_message #{n}): {e:?}"));
+                            }
                             break;
                         }
                     }
@@ -704,8 +860,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         }
                         Ok(None) => break,
                         Err(e) => {
-                            stats.warn("bad_message");
-                            log(format!("warning: a camera info message could not be read: {e:?}"));
+                            let n = stats.warn("bad_message");
+                            if worth_logging(n) {
+                                log(format!("warning: a camera info message could not be read (bad_message #{n}): {e:?}"));
+                            }
                             break;
                         }
                     }
@@ -721,6 +879,24 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         }
                     }
                 }
+            }
+            if let Some(s) = &tf_sub {
+                loop {
+                    match s.take() {
+                        Ok(Some((m, _))) => mounts.add(&m, stats),
+                        Ok(None) => break,
+                        Err(e) => {
+                            let n = stats.warn("bad_message");
+                            if worth_logging(n) {
+                                log(format!("warning: a /tf_static message could not be read (bad_message #{n}): {e:?}"));
+                            }
+                            break;
+                        }
+                    }
+                }
+            }
+            for f in frames.iter_mut() {
+                f.mount = mounts.for_frame(&f.header.frame_id, stats);
             }
             let mut paired: Vec<Frame> = Vec::new();
             for f in frames {
@@ -746,8 +922,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                         }
                         Ok(None) => break,
                         Err(e) => {
-                            stats.warn("bad_message");
-                            log(format!("warning: a depth message could not be read: {e:?}"));
+                            let n = stats.warn("bad_message");
+                            if worth_logging(n) {
+                                log(format!("warning: a depth message could not be read (bad_message #{n}): {e:?}"));
+                            }
                             break;
                         }
                     }
@@ -776,7 +954,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         if let (Some(period), Some(d)) = (diag_period, &diagnostics) {
             if last_diag.0.elapsed() >= period {
                 let now = stats.snapshot();
-                let st = diag::status(&fq_name, &now, &last_diag.1, last_diag.0.elapsed().as_secs_f64());
+                let st = diag::status(&fq_name, &now, &last_diag.1, last_diag.0.elapsed().as_secs_f64(), &health);
                 if d.publish(diag::array(st)).is_err() {
                     stats.warn("publish_failed");
                 }
@@ -799,6 +977,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     drop(input);
     drop(depth_sub);
     drop(info_sub);
+    drop(tf_sub);
     drop(metrics);
     drop(node);
     drop(context);

@@ -10,6 +10,10 @@ use serde::Deserialize;
 /// The node's name: outputs are `~/mask` = `/<namespace>/freespace/mask`.
 pub const NODE_NAME: &str = "freespace";
 
+/// The mount assumed when neither TF nor the parameters give one: (height m, pitch down °,
+/// roll °) = (0.6, 0, 0), a small service robot's level camera (the procedural scenes' height).
+pub const ASSUMED_MOUNT: (f32, f32, f32) = (0.6, 0.0, 0.0);
+
 /// How a frame is labelled.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -62,11 +66,40 @@ pub struct Params {
     pub grid_length: f32,
     /// Grid extent across, centred on the optical axis, metres (default 4).
     pub grid_width: f32,
-    /// Camera height above the floor, metres (default 0.6): scales a plane fitted on
-    /// monocular (relative) depth, and places the floor when no plane was fitted.
-    pub camera_height: f32,
-    /// Downward pitch of the camera, degrees (default 0), used when no plane was fitted.
-    pub camera_pitch: f32,
+    /// Camera height above the floor, metres (default: none, 0.6 assumed). With
+    /// `camera_pitch` / `camera_roll` the camera's mount when there is no TF: it scales
+    /// monocular depth, places the floor when no plane was fitted, and bounds the fitted plane.
+    /// Setting any of the three makes the mount known.
+    pub camera_height: Option<f32>,
+    /// Downward pitch of the optical axis, degrees (default: none, 0 assumed).
+    pub camera_pitch: Option<f32>,
+    /// Roll about the optical axis, degrees, positive with the image's right side down
+    /// (default: none, 0 assumed).
+    pub camera_roll: Option<f32>,
+    /// Read the camera's mount from `/tf_static` (default true): the pose of the camera frame
+    /// in `base_frame`; the parameters above are used until (and unless) it is there.
+    pub tf: bool,
+    /// The robot's base frame, on the floor (REP 120 `base_footprint`; default), for the mount
+    /// and `~/grid_base`.
+    pub base_frame: String,
+    /// The camera's frame in TF (default: none, the image's `header.frame_id`).
+    pub camera_frame: Option<String>,
+    /// Largest angle between a fitted floor plane and a known mount's, degrees (default 8);
+    /// beyond it the fit is rejected for the grid and the cloud, and counted.
+    pub plane_tolerance_deg: f64,
+    /// Publish `~/points` (organized `sensor_msgs/PointCloud2`; default true).
+    pub points: bool,
+    /// Keep one pixel in `decimation × decimation` for `~/mask`, `~/confidence` and `~/points`
+    /// (default 1: the input's resolution, `~/mask` byte-equal to `freespace label`).
+    pub decimation: usize,
+    /// Points farther than this from the camera are NaN, metres (default 5).
+    pub max_range: f32,
+    /// `/diagnostics` WARNs when the published rate falls below this while the camera delivers
+    /// at least as much, Hz (default 1; 0: off).
+    pub min_rate_hz: f64,
+    /// `/diagnostics` WARNs when the median receipt-to-publish latency of the recent frames
+    /// exceeds this, ms (default 1000; 0: off).
+    pub max_latency_ms: f64,
     /// Seconds between `/diagnostics` messages (default 1; 0: none).
     pub diagnostics_period_s: f64,
     /// TCP port of the Prometheus `/metrics` listener (every interface); none (default): off.
@@ -118,8 +151,18 @@ impl Default for Params {
             grid_resolution: 0.05,
             grid_length: 5.0,
             grid_width: 4.0,
-            camera_height: 0.6,
-            camera_pitch: 0.0,
+            camera_height: None,
+            camera_pitch: None,
+            camera_roll: None,
+            tf: true,
+            base_frame: "base_footprint".into(),
+            camera_frame: None,
+            plane_tolerance_deg: 8.0,
+            points: true,
+            decimation: 1,
+            max_range: 5.0,
+            min_rate_hz: 1.0,
+            max_latency_ms: 1000.0,
             diagnostics_period_s: 1.0,
             metrics_port: None,
             profile: Profile::Realtime,
@@ -193,7 +236,7 @@ mod tests {
         assert_eq!(p.max_pixels, 40_000_000);
         assert!(p.grid && p.metrics_port.is_none());
         let p = from_yaml("freespace:\n  ros__parameters:\n    grid_resolution: 0.1\n    grid_length: 3.0\n    camera_height: 0.3\n    metrics_port: 9100\n    grid: false\n", "/").unwrap();
-        assert_eq!((p.grid_resolution, p.grid_length, p.grid_width, p.camera_height), (0.1, 3.0, 4.0, 0.3));
+        assert_eq!((p.grid_resolution, p.grid_length, p.grid_width, p.camera_height), (0.1, 3.0, 4.0, Some(0.3)));
         assert_eq!((p.metrics_port, p.grid), (Some(9100), false));
         let e = from_yaml("freespace:\n  ros__parameters:\n    image_topik: x\n", "/").unwrap_err();
         assert!(format!("{e:#}").contains("image_topik"), "{e:#}");

@@ -2,17 +2,23 @@
 //! ([`crate::annotate`]): one [`Engine`] per worker (the labeller with the policy's models, or a
 //! segmenter), and the output messages built from its result with the input's header.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use freespace_core::image::{DepthMap, Intrinsics, Mask, RgbImage};
-use freespace_labeller::label::{Labelled, Labeller};
+use freespace_core::cloud::{floor_scale, organized_points, CloudError, Decimation, PointSource};
+use freespace_core::geometry::Plane;
+use freespace_core::grid::{project_mask, GroundFrame, GroundGrid, PlaneSource};
+use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
+use freespace_core::mount::{choose_ground, Mount, MountSource, PlaneDecision, PlaneSmoother, PlaneTolerance};
+use freespace_labeller::label::{Labelled, Labeller, ProbabilitySource};
 use freespace_labeller::models::{self, SegmenterModel};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice};
 use freespace_labeller::runtime::SessionConfig;
 
 use crate::convert;
-use crate::msg::{Header, Image};
+use crate::msg::{Header, Image, OccupancyGrid, PointCloud2};
 use crate::params::{Method, Params};
 
 /// The policy request the parameters make: the same fields, defaults and rules as
@@ -66,6 +72,10 @@ pub struct Labelling {
     pub mask: Mask,
     /// P(free) per pixel when the method gives one (the segmenter); `None`: the mask is binary.
     pub probability: Option<Vec<f32>>,
+    /// P(free) per pixel the decision was made on, for `~/confidence`: the segmenter's
+    /// probability, or the labeller's fused score (default mode with a semantic prior); `None`
+    /// when the mode decides whole superpixels (no per-pixel score).
+    pub score: Option<Vec<f32>>,
     /// The labeller's full result (depth, ground plane, intrinsics; its `mask` moved out), for
     /// the node's grid; `None` with a segmenter.
     pub labelled: Option<Labelled>,
@@ -108,18 +118,41 @@ impl Engine {
         }
     }
 
+    /// One line naming what labels the frames, for the start-up log and `/diagnostics`: the
+    /// segmenter (`name (WxH, float|int8)`), or the labeller's models and profile.
+    pub fn describe(&self, p: &Params) -> String {
+        match self {
+            Engine::Model(s) => format!("method model: segmenter {}", s.describe()),
+            Engine::Auto(l) => {
+                let c = l.config();
+                let name = |n: &Option<String>| n.clone().unwrap_or_else(|| "none".into());
+                format!(
+                    "method auto, profile {}: depth {}, semantic prior {}, features {}",
+                    p.profile,
+                    if p.depth_topic.is_some() { "sensor".to_string() } else { name(&c.depth) },
+                    name(&c.semantic_prior),
+                    name(&c.features)
+                )
+            }
+        }
+    }
+
     /// Labels one frame (`depth`: registered sensor depth; `camera`: CameraInfo intrinsics,
     /// else the labeller's default field of view — both used by method `auto`).
     pub fn run(&mut self, rgb: &RgbImage, depth: Option<&DepthMap>, camera: Option<&Intrinsics>) -> Result<Labelling> {
         match self {
             Engine::Auto(l) => {
                 let mut out = l.label_with_camera(rgb, depth, camera)?;
+                let score = match out.probability() {
+                    (p, ProbabilitySource::Fused) => Some(p),
+                    (_, ProbabilitySource::Mask) => None,
+                };
                 let mask = std::mem::replace(&mut out.mask, Mask::new(0, 0));
-                Ok(Labelling { mask, probability: None, labelled: Some(out) })
+                Ok(Labelling { mask, probability: None, score, labelled: Some(out) })
             }
             Engine::Model(s) => {
                 let seg = s.predict(rgb)?;
-                Ok(Labelling { mask: seg.argmax, probability: Some(seg.probability), labelled: None })
+                Ok(Labelling { mask: seg.argmax, score: Some(seg.probability.clone()), probability: Some(seg.probability), labelled: None })
             }
         }
     }
@@ -146,5 +179,301 @@ pub fn output_images(header: &Header, mask: &Mask, probability: Option<&[f32]>, 
         mask: convert::mask_msg(header, mask),
         probability: prob,
         overlay: rgb.map(|rgb| convert::overlay_msg(header, rgb, mask)),
+    }
+}
+
+/// Where the node's 3-D outputs stand: the camera's mount, and the frame id of the robot's base
+/// when the mount came from TF (then `~/grid_base` is published in that frame).
+#[derive(Debug, Clone, PartialEq)]
+pub struct MountInfo {
+    /// The mount in use for this frame.
+    pub mount: Mount,
+    /// `base_frame`, when `mount` came from `/tf_static`.
+    pub base_frame: Option<String>,
+}
+
+/// The mount the parameters give: known when `camera_height`, `camera_pitch` or `camera_roll`
+/// was set, else the assumed 0.6 m level camera (fitted planes are then smoothed, not checked).
+pub fn parameter_mount(p: &Params) -> Result<Mount> {
+    let known = p.camera_height.is_some() || p.camera_pitch.is_some() || p.camera_roll.is_some();
+    let d = crate::params::ASSUMED_MOUNT;
+    Mount::from_parameters(
+        p.camera_height.unwrap_or(d.0) as f64,
+        p.camera_pitch.unwrap_or(d.1) as f64,
+        p.camera_roll.unwrap_or(d.2) as f64,
+        if known { MountSource::Parameters } else { MountSource::Assumed },
+    )
+    .map_err(|e| anyhow!("{e}"))
+}
+
+/// One frame's ground: the plane used and what was decided about the fitted one.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameGround {
+    /// The ground frame (camera coordinates, metres; its `metres_per_depth_unit` scales the
+    /// labeller's depth).
+    pub frame: GroundFrame,
+    /// What [`choose_ground`] did.
+    pub decision: PlaneDecision,
+    /// Metres per unit of the labeller's depth, when known (metric depth: 1; relative depth:
+    /// from the accepted plane, else from the floor under the free pixels).
+    pub metres_per_unit: Option<f32>,
+    /// The mask's intrinsics (input size).
+    pub intrinsics: Intrinsics,
+}
+
+/// Per-worker state of the 3-D outputs: the plane smoother of an unknown mount.
+#[derive(Debug, Default)]
+pub struct GroundState {
+    smoother: PlaneSmoother,
+}
+
+/// The intrinsics of a mask: those the labeller used (scaled), else CameraInfo's, else the
+/// default field of view.
+pub fn mask_intrinsics(mask: &Mask, labelled: Option<&Labelled>, camera: Option<&Intrinsics>) -> Intrinsics {
+    let (w, h) = (mask.width(), mask.height());
+    match (labelled, camera) {
+        (Some(l), _) => l.intrinsics.scaled(l.work_size.0, l.work_size.1, w, h),
+        (None, Some(k)) => *k,
+        (None, None) => Intrinsics::default_for(w, h),
+    }
+}
+
+impl GroundState {
+    /// The ground of one frame: the labeller's plane checked against a known mount or smoothed
+    /// (unknown mount), else the mount's floor.
+    pub fn ground(&mut self, p: &Params, mask: &Mask, labelled: Option<&Labelled>, camera: Option<&Intrinsics>, mount: &Mount) -> Result<FrameGround> {
+        let intrinsics = mask_intrinsics(mask, labelled, camera);
+        let depth = labelled.and_then(|l| l.depth.as_ref());
+        let tolerance = PlaneTolerance { max_angle_deg: p.plane_tolerance_deg, ..PlaneTolerance::default() };
+        let smoother = (!mount.is_known()).then_some(&mut self.smoother);
+        let (frame, decision) = choose_ground(labelled.and_then(|l| l.ground.as_ref()), depth.map(|d| d.scale()), mount, &tolerance, smoother)
+            .ok_or_else(|| anyhow!("no ground frame for a camera {:.2} m above the floor", mount.height_m()))?;
+        let metres_per_unit = match depth.map(|d| d.scale()) {
+            None => None,
+            Some(DepthScale::Metric) => Some(1.0),
+            Some(DepthScale::Relative) if frame.source == PlaneSource::FittedRelative => Some(frame.metres_per_depth_unit),
+            Some(DepthScale::Relative) => depth.and_then(|d| floor_scale(mask, d, &intrinsics, &mount.floor_plane(), 4)),
+        };
+        Ok(FrameGround { frame, decision, metres_per_unit, intrinsics })
+    }
+}
+
+/// The grid of `mask` in `frame`, with the labeller's depth where its scale is known.
+fn project(p: &Params, mask: &Mask, labelled: Option<&Labelled>, g: &FrameGround, mut frame: GroundFrame) -> Result<GroundGrid> {
+    let depth = match (labelled.and_then(|l| l.depth.as_ref()), g.metres_per_unit) {
+        (Some(d), Some(k)) => {
+            frame.metres_per_depth_unit = k;
+            Some(d)
+        }
+        _ => None,
+    };
+    Ok(project_mask(mask, &g.intrinsics, &frame, depth, &crate::node::grid_params(p))?)
+}
+
+/// `~/grid`: `mask` on the frame's ground plane, in the camera's ground frame.
+pub fn camera_grid(p: &Params, mask: &Mask, labelled: Option<&Labelled>, g: &FrameGround) -> Result<GroundGrid> {
+    project(p, mask, labelled, g, g.frame)
+}
+
+/// `~/grid_base`: `mask` on the mount's floor, in the robot's base frame (x forward, y left,
+/// origin under the base).
+pub fn base_grid(p: &Params, mask: &Mask, labelled: Option<&Labelled>, g: &FrameGround, mount: &Mount) -> Result<GroundGrid> {
+    project(p, mask, labelled, g, mount.base_ground_frame())
+}
+
+/// The decimation of an input of `width × height`: exact when the factor divides both sides,
+/// else (the error returned beside it, for a counted warning) cropping the partial blocks.
+pub fn decimation(p: &Params, width: usize, height: usize) -> (Decimation, Option<CloudError>) {
+    match Decimation::exact(width, height, p.decimation) {
+        Ok(d) => (d, None),
+        Err(e) => {
+            let d = Decimation::cropping(width, height, p.decimation).unwrap_or(Decimation { factor: 1, input: (width, height), output: (width, height) });
+            (d, Some(e))
+        }
+    }
+}
+
+/// `~/points`: the organized cloud (camera optical frame, metres) at `d`'s output size: sensor
+/// depth where given; else the labeller's depth at its known scale, with the free pixels of
+/// relative (monocular) depth on the frame's floor; else the floor of the frame's ground.
+pub fn points(p: &Params, d: &Decimation, mask: &Mask, sensor_depth: Option<&DepthMap>, labelled: Option<&Labelled>, g: &FrameGround) -> Vec<[f32; 3]> {
+    let floor = Plane { normal: g.frame.z, d: g.frame.camera_height_m };
+    let source = match (sensor_depth, labelled.and_then(|l| l.depth.as_ref()), g.metres_per_unit) {
+        (Some(s), _, _) => PointSource::Depth { depth: s, metres_per_unit: 1.0 },
+        (None, Some(l), Some(k)) if l.scale() == DepthScale::Relative => PointSource::FloorWhere { depth: l, metres_per_unit: k, floor: &floor, on_floor: mask.as_slice() },
+        (None, Some(l), Some(k)) => PointSource::Depth { depth: l, metres_per_unit: k },
+        _ => PointSource::Floor(&floor),
+    };
+    organized_points(d, &g.intrinsics, source, p.max_range)
+}
+
+/// `~/confidence` values: 255 · the confidence in each pixel's own class (P(free) on a free
+/// pixel, 1 − P(free) on a not-free one); 255 everywhere when the method has no per-pixel score.
+pub fn confidence(mask: &[bool], p_free: Option<&[f32]>) -> Vec<u8> {
+    match p_free {
+        Some(p) if p.len() == mask.len() => mask
+            .iter()
+            .zip(p)
+            .map(|(&m, &q)| {
+                let c = if m { q } else { 1.0 - q };
+                (c.clamp(0.0, 1.0) * 255.0).round() as u8
+            })
+            .collect(),
+        _ => vec![255; mask.len()],
+    }
+}
+
+/// The Nav2 semantic segmentation layer's three inputs of one frame, at one resolution, each
+/// with the input's header.
+pub struct LayerInputs {
+    /// `~/mask` (mono8 class ids), decimated.
+    pub mask: Image,
+    /// `~/confidence` (mono8), decimated.
+    pub confidence: Image,
+    /// `~/points` (organized `PointCloud2`), when asked for.
+    pub points: Option<PointCloud2>,
+}
+
+/// Builds [`LayerInputs`]: `d` picks the same pixels for all three.
+pub fn layer_inputs(header: &Header, d: &Decimation, mask: &Mask, score: Option<&[f32]>, points: Option<&[[f32; 3]]>) -> LayerInputs {
+    let (ow, oh) = d.output;
+    let m: Vec<bool> = if d.factor == 1 { mask.as_slice().to_vec() } else { d.sample(mask.as_slice()) };
+    let s: Option<Vec<f32>> = score.filter(|s| s.len() == mask.as_slice().len()).map(|s| if d.factor == 1 { s.to_vec() } else { d.sample(s) });
+    let conf = confidence(&m, s.as_deref());
+    LayerInputs {
+        mask: convert::mono8(header, ow, oh, m.iter().map(|&f| f as u8).collect()),
+        confidence: convert::mono8(header, ow, oh, conf),
+        points: points.map(|pts| convert::cloud_msg(header, ow, oh, pts)),
+    }
+}
+
+/// Something about one frame worth counting (and logging, throttled): `kind` names the counter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameNote {
+    /// Counter name (`grid_failed`, `bad_decimation`, …).
+    pub kind: &'static str,
+    /// What happened, for the log.
+    pub message: String,
+}
+
+/// Every output message of one labelled frame, each with the input's header, and what happened
+/// on the way.
+pub struct FrameOutputs {
+    /// `~/mask`, `~/confidence`, `~/points`.
+    pub layer: LayerInputs,
+    /// `~/probability` (mono8 round(255 · P(free)); 0/255 for a binary mask), decimated as the mask.
+    pub probability: Image,
+    /// `~/overlay`, input size, with `overlay`.
+    pub overlay: Option<Image>,
+    /// `~/grid` (camera ground frame), with `grid`.
+    pub grid: Option<OccupancyGrid>,
+    /// `~/grid_base` (the base frame), with `grid` and a mount from TF.
+    pub grid_base: Option<OccupancyGrid>,
+    /// The ground used: where its plane came from and what was decided about the fitted one.
+    pub plane: Option<(PlaneSource, PlaneDecision)>,
+    /// Warnings to count.
+    pub notes: Vec<FrameNote>,
+    /// Stage timings, ms (`grid`, `points`).
+    pub stages: Vec<(&'static str, f64)>,
+}
+
+/// The name of a plane decision, for counters.
+pub fn decision_name(d: &PlaneDecision) -> &'static str {
+    match d {
+        PlaneDecision::Fitted => "fitted",
+        PlaneDecision::Smoothed => "smoothed",
+        PlaneDecision::Rejected { .. } => "rejected",
+        PlaneDecision::Outlier => "outlier",
+        PlaneDecision::NoFit => "no_fit",
+    }
+}
+
+/// The name of a plane source, for counters.
+pub fn source_name(s: PlaneSource) -> &'static str {
+    match s {
+        PlaneSource::FittedMetric => "fitted_metric",
+        PlaneSource::FittedRelative => "fitted_relative",
+        PlaneSource::Mount => "mount",
+    }
+}
+
+/// Builds [`FrameOutputs`] of one frame (the node's worker and `freespace annotate` both call
+/// this). `rgb` for the overlay; `sensor_depth` the registered depth at the image's size;
+/// `camera` CameraInfo's intrinsics; `state` the worker's plane smoother.
+#[allow(clippy::too_many_arguments)]
+pub fn frame_outputs(
+    p: &Params,
+    header: &Header,
+    l: &Labelling,
+    rgb: Option<&RgbImage>,
+    sensor_depth: Option<&DepthMap>,
+    camera: Option<&Intrinsics>,
+    mount: &MountInfo,
+    state: &mut GroundState,
+) -> FrameOutputs {
+    let mask = &l.mask;
+    let labelled = l.labelled.as_ref();
+    let mut notes = Vec::new();
+    let mut stages = Vec::new();
+    let (dec, dec_err) = decimation(p, mask.width(), mask.height());
+    if let Some(e) = dec_err {
+        notes.push(FrameNote { kind: "bad_decimation", message: format!("{e}; the partial blocks at the right and bottom are left out") });
+    }
+    let need_ground = p.grid || p.points;
+    let ground = if need_ground {
+        match catch_unwind(AssertUnwindSafe(|| state.ground(p, mask, labelled, camera, &mount.mount))) {
+            Ok(Ok(g)) => Some(g),
+            Ok(Err(e)) => {
+                notes.push(FrameNote { kind: "grid_failed", message: format!("{e:#}") });
+                None
+            }
+            Err(_) => {
+                notes.push(FrameNote { kind: "grid_failed", message: "the ground plane panicked".into() });
+                None
+            }
+        }
+    } else {
+        None
+    };
+    let (mut grid, mut grid_base) = (None, None);
+    if let (true, Some(g)) = (p.grid, &ground) {
+        let t0 = Instant::now();
+        match catch_unwind(AssertUnwindSafe(|| camera_grid(p, mask, labelled, g))) {
+            Ok(Ok(c)) => grid = Some(convert::grid_msg(header, &c)),
+            Ok(Err(e)) => notes.push(FrameNote { kind: "grid_failed", message: format!("{e:#}") }),
+            Err(_) => notes.push(FrameNote { kind: "grid_failed", message: "the grid projection panicked".into() }),
+        }
+        if let Some(base) = &mount.base_frame {
+            match catch_unwind(AssertUnwindSafe(|| base_grid(p, mask, labelled, g, &mount.mount))) {
+                Ok(Ok(b)) => grid_base = Some(convert::grid_msg_in(&Header { stamp: header.stamp, frame_id: base.clone() }, &b)),
+                Ok(Err(e)) => notes.push(FrameNote { kind: "grid_failed", message: format!("base frame: {e:#}") }),
+                Err(_) => notes.push(FrameNote { kind: "grid_failed", message: "the base-frame grid panicked".into() }),
+            }
+        }
+        stages.push(("grid", t0.elapsed().as_secs_f64() * 1e3));
+    }
+    let t0 = Instant::now();
+    let pts = match (p.points, &ground) {
+        (true, Some(g)) => Some(points(p, &dec, mask, sensor_depth, labelled, g)),
+        (true, None) => Some(vec![[f32::NAN; 3]; dec.output.0 * dec.output.1]),
+        _ => None,
+    };
+    let layer = layer_inputs(header, &dec, mask, l.score.as_deref(), pts.as_deref());
+    let prob: Option<Vec<f32>> = l.probability.as_deref().filter(|q| q.len() == mask.as_slice().len()).map(|q| if dec.factor == 1 { q.to_vec() } else { dec.sample(q) });
+    let (ow, oh) = dec.output;
+    let probability = match prob {
+        Some(q) => convert::probability_msg(header, ow, oh, &q),
+        None => convert::mono8(header, ow, oh, layer.mask.data.iter().map(|&f| if f == 1 { 255 } else { 0 }).collect()),
+    };
+    stages.push(("points", t0.elapsed().as_secs_f64() * 1e3));
+    FrameOutputs {
+        layer,
+        probability,
+        overlay: rgb.map(|rgb| convert::overlay_msg(header, rgb, mask)),
+        grid,
+        grid_base,
+        plane: ground.map(|g| (g.frame.source, g.decision)),
+        notes,
+        stages,
     }
 }

@@ -17,10 +17,10 @@ const LATENCY_WINDOW: usize = 1000;
 /// Stage names, in pipeline order: `decode` (message to pixels, at receipt), `wait` (in the
 /// slot until a worker takes it), `label` (the labeller or segmenter, whole), its parts
 /// `resize`, `depth`, `semantic`, `features`, `pipeline`, `upsample` (method auto), `grid`
-/// (projection onto the ground), `publish` (result to messages sent), `total` (receipt to
-/// mask published).
-pub const STAGES: [&str; 12] =
-    ["decode", "wait", "label", "resize", "depth", "semantic", "features", "pipeline", "upsample", "grid", "publish", "total"];
+/// (projection onto the ground, both grids), `points` (the cloud, the confidence and the
+/// decimated images), `publish` (result to messages sent), `total` (receipt to mask published).
+pub const STAGES: [&str; 13] =
+    ["decode", "wait", "label", "resize", "depth", "semantic", "features", "pipeline", "upsample", "grid", "points", "publish", "total"];
 
 #[derive(Debug, Default)]
 struct Stage {
@@ -43,12 +43,16 @@ pub struct Stats {
     pub published: AtomicU64,
     /// Occupancy grids published.
     pub grids_published: AtomicU64,
+    /// Point clouds published.
+    pub clouds_published: AtomicU64,
     /// Frames replaced in the slot while every worker was busy (or left there at shutdown).
     pub dropped_busy: AtomicU64,
     /// Images replaced while waiting for a depth frame within the tolerance.
     pub dropped_unpaired: AtomicU64,
     warnings: Mutex<BTreeMap<&'static str, u64>>,
     planes: Mutex<BTreeMap<&'static str, u64>>,
+    decisions: Mutex<BTreeMap<&'static str, u64>>,
+    mount: Mutex<Option<String>>,
     stages: Mutex<BTreeMap<&'static str, Stage>>,
 }
 
@@ -78,6 +82,8 @@ pub struct Snapshot {
     pub published: u64,
     /// See [`Stats::grids_published`].
     pub grids_published: u64,
+    /// See [`Stats::clouds_published`].
+    pub clouds_published: u64,
     /// See [`Stats::dropped_busy`].
     pub dropped_busy: u64,
     /// See [`Stats::dropped_unpaired`].
@@ -87,6 +93,11 @@ pub struct Snapshot {
     pub warnings: BTreeMap<&'static str, u64>,
     /// Grids by ground-plane source (`fitted_metric`, `fitted_relative`, `mount`).
     pub planes: BTreeMap<&'static str, u64>,
+    /// Frames by what was decided about the fitted floor plane (`fitted`, `smoothed`,
+    /// `rejected` by the known mount, `outlier` of the smoother, `no_fit`).
+    pub decisions: BTreeMap<&'static str, u64>,
+    /// The mount from TF, once there (`None`: the parameters').
+    pub mount: Option<String>,
     /// Receipt-to-publish latency, median of the recent frames, ms.
     pub latency_p50_ms: Option<f64>,
     /// 90th percentile, ms.
@@ -119,6 +130,21 @@ impl Stats {
     /// Counts one grid made on a plane from `source`.
     pub fn plane(&self, source: &'static str) {
         *lock(&self.planes).entry(source).or_default() += 1;
+    }
+
+    /// Counts one frame's plane decision.
+    pub fn decision(&self, name: &'static str) {
+        *lock(&self.decisions).entry(name).or_default() += 1;
+    }
+
+    /// Frames with plane decision `name` so far.
+    pub fn decisions_of(&self, name: &str) -> u64 {
+        lock(&self.decisions).get(name).copied().unwrap_or(0)
+    }
+
+    /// Records the mount TF gave.
+    pub fn set_mount(&self, desc: String) {
+        *lock(&self.mount) = Some(desc);
     }
 
     /// Records one receipt-to-publish latency (the `total` stage).
@@ -167,10 +193,13 @@ impl Stats {
             processed: g(&self.processed),
             published: g(&self.published),
             grids_published: g(&self.grids_published),
+            clouds_published: g(&self.clouds_published),
             dropped_busy: g(&self.dropped_busy),
             dropped_unpaired: g(&self.dropped_unpaired),
             warnings: lock(&self.warnings).clone(),
             planes: lock(&self.planes).clone(),
+            decisions: lock(&self.decisions).clone(),
+            mount: lock(&self.mount).clone(),
             latency_p50_ms: percentile(&total, 0.5),
             latency_p90_ms: percentile(&total, 0.9),
             latency_p95_ms: percentile(&total, 0.95),
@@ -184,13 +213,14 @@ impl Stats {
     pub fn prometheus(&self, workers: usize) -> String {
         let snap = self.snapshot();
         let mut s = String::new();
-        let counters: [(&str, &str, u64); 8] = [
+        let counters: [(&str, &str, u64); 9] = [
             ("freespace_ros2_images_received_total", "Image messages received (colour or compressed).", snap.received),
             ("freespace_ros2_depth_received_total", "Depth messages received.", snap.depth_received),
             ("freespace_ros2_camera_info_received_total", "CameraInfo messages received.", snap.camera_info_received),
             ("freespace_ros2_frames_processed_total", "Frames labelled.", snap.processed),
             ("freespace_ros2_masks_published_total", "Masks published on ~/mask.", snap.published),
             ("freespace_ros2_grids_published_total", "Occupancy grids published on ~/grid.", snap.grids_published),
+            ("freespace_ros2_clouds_published_total", "Point clouds published on ~/points.", snap.clouds_published),
             ("freespace_ros2_warnings_all_total", "Rejected frames and failures, every kind.", snap.warnings.values().sum()),
             ("freespace_ros2_frames_dropped_all_total", "Frames dropped, every reason.", snap.dropped_busy + snap.dropped_unpaired),
         ];
@@ -210,6 +240,11 @@ impl Stats {
         let _ = writeln!(s, "# TYPE freespace_ros2_grid_planes_total counter");
         for (k, v) in &snap.planes {
             let _ = writeln!(s, "freespace_ros2_grid_planes_total{{source=\"{k}\"}} {v}");
+        }
+        let _ = writeln!(s, "# HELP freespace_ros2_plane_decisions_total Frames by what was decided about the fitted floor plane.");
+        let _ = writeln!(s, "# TYPE freespace_ros2_plane_decisions_total counter");
+        for (k, v) in &snap.decisions {
+            let _ = writeln!(s, "freespace_ros2_plane_decisions_total{{decision=\"{k}\"}} {v}");
         }
         let _ = writeln!(s, "# HELP freespace_workers Worker threads (workers).\n# TYPE freespace_workers gauge\nfreespace_workers {workers}");
         let _ = writeln!(s, "# HELP freespace_stage_duration_seconds Time per stage of a frame (total: receipt to mask published).");

@@ -175,9 +175,17 @@ fn masks_over_cyclonedds_equal_freespace_label() {
     }
     let tmp = tempfile::tempdir().unwrap();
     let models = models_dir(tmp.path());
-    let params = Params { metrics_port: Some(0), ..Params::default() };
     let (w, h) = (640, 480);
-    let frames: Vec<RgbImage> = (0..3).map(|seed| render(&SceneParams { width: w, height: h, seed, ..Default::default() }).rgb).collect();
+    let scenes: Vec<_> = (0..3).map(|seed| render(&SceneParams { width: w, height: h, seed, ..Default::default() })).collect();
+    // The scenes' camera mount, known: each frame's ground is then decided on its own (an unknown
+    // mount smooths the fitted floor over frames, so the node's grid would depend on the order).
+    let params = Params {
+        metrics_port: Some(0),
+        camera_height: Some(scenes[0].camera_height_m),
+        camera_pitch: Some(scenes[0].pitch_down_deg),
+        ..Params::default()
+    };
+    let frames: Vec<RgbImage> = scenes.into_iter().map(|s| s.rgb).collect();
 
     // What `freespace label --profile realtime` gives for these frames (the node's default
     // profile): the same policy request and labeller.

@@ -24,7 +24,6 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
 
 
 def check():
@@ -47,124 +46,14 @@ def main():
     if a.check:
         sys.exit(check())
 
-    from cyclonedds.core import Policy, Qos
-    from cyclonedds.domain import DomainParticipant
-    from cyclonedds.idl import IdlStruct
-    from cyclonedds.idl.types import array, float32, float64, int8, int32, sequence, uint8, uint16, uint32
-    from cyclonedds.pub import DataWriter
-    from cyclonedds.sub import DataReader
-    from cyclonedds.topic import Topic
-    from cyclonedds.util import duration
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import ros2_types
 
-    @dataclass
-    class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-        sec: int32 = 0
-        nanosec: uint32 = 0
-
-    @dataclass
-    class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-        stamp: Time = field(default_factory=Time)
-        frame_id: str = ""
-
-    @dataclass
-    class Image(IdlStruct, typename="sensor_msgs::msg::dds_::Image_"):
-        header: Header = field(default_factory=Header)
-        height: uint32 = 0
-        width: uint32 = 0
-        encoding: str = ""
-        is_bigendian: uint8 = 0
-        step: uint32 = 0
-        # ROS's uint8[]; a bytes value serialises as is (iterating it gives the ints).
-        data: sequence[uint8] = b""
-
-    @dataclass
-    class CompressedImage(IdlStruct, typename="sensor_msgs::msg::dds_::CompressedImage_"):
-        header: Header = field(default_factory=Header)
-        format: str = ""
-        data: sequence[uint8] = b""
-
-    @dataclass
-    class VisionClass(IdlStruct, typename="vision_msgs::msg::dds_::VisionClass_"):
-        class_id: uint16 = 0
-        class_name: str = ""
-
-    @dataclass
-    class LabelInfo(IdlStruct, typename="vision_msgs::msg::dds_::LabelInfo_"):
-        header: Header = field(default_factory=Header)
-        class_map: sequence[VisionClass] = field(default_factory=list)
-        threshold: float32 = 0.0
-
-    @dataclass
-    class Point(IdlStruct, typename="geometry_msgs::msg::dds_::Point_"):
-        x: float64 = 0.0
-        y: float64 = 0.0
-        z: float64 = 0.0
-
-    @dataclass
-    class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
-        x: float64 = 0.0
-        y: float64 = 0.0
-        z: float64 = 0.0
-        w: float64 = 1.0
-
-    @dataclass
-    class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
-        position: Point = field(default_factory=Point)
-        orientation: Quaternion = field(default_factory=Quaternion)
-
-    @dataclass
-    class MapMetaData(IdlStruct, typename="nav_msgs::msg::dds_::MapMetaData_"):
-        map_load_time: Time = field(default_factory=Time)
-        resolution: float32 = 0.0
-        width: uint32 = 0
-        height: uint32 = 0
-        origin: Pose = field(default_factory=Pose)
-
-    @dataclass
-    class OccupancyGrid(IdlStruct, typename="nav_msgs::msg::dds_::OccupancyGrid_"):
-        header: Header = field(default_factory=Header)
-        info: MapMetaData = field(default_factory=MapMetaData)
-        data: sequence[int8] = field(default_factory=list)
-
-    @dataclass
-    class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
-        key: str = ""
-        value: str = ""
-
-    @dataclass
-    class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
-        level: uint8 = 0
-        name: str = ""
-        message: str = ""
-        hardware_id: str = ""
-        values: sequence[KeyValue] = field(default_factory=list)
-
-    @dataclass
-    class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
-        header: Header = field(default_factory=Header)
-        status: sequence[DiagnosticStatus] = field(default_factory=list)
-
-    @dataclass
-    class RegionOfInterest(IdlStruct, typename="sensor_msgs::msg::dds_::RegionOfInterest_"):
-        x_offset: uint32 = 0
-        y_offset: uint32 = 0
-        height: uint32 = 0
-        width: uint32 = 0
-        do_rectify: bool = False
-
-    @dataclass
-    class CameraInfo(IdlStruct, typename="sensor_msgs::msg::dds_::CameraInfo_"):
-        header: Header = field(default_factory=Header)
-        height: uint32 = 0
-        width: uint32 = 0
-        distortion_model: str = ""
-        d: sequence[float64] = field(default_factory=list)
-        k: array[float64, 9] = field(default_factory=lambda: [0.0] * 9)
-        r: array[float64, 9] = field(default_factory=lambda: [0.0] * 9)
-        p: array[float64, 12] = field(default_factory=lambda: [0.0] * 12)
-        binning_x: uint32 = 0
-        binning_y: uint32 = 0
-        roi: RegionOfInterest = field(default_factory=RegionOfInterest)
+    t = ros2_types.load()
+    Policy, Qos, DomainParticipant, DataWriter, DataReader, Topic, duration = (
+        t.Policy, t.Qos, t.DomainParticipant, t.DataWriter, t.DataReader, t.Topic, t.duration)
+    Time, Header, Image, CompressedImage, LabelInfo, OccupancyGrid, DiagnosticArray, CameraInfo = (
+        t.Time, t.Header, t.Image, t.CompressedImage, t.LabelInfo, t.OccupancyGrid, t.DiagnosticArray, t.CameraInfo)
 
     plan = json.load(open(a.plan or a.stream))
     dp = DomainParticipant(plan["domain"])

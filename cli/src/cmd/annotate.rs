@@ -49,22 +49,43 @@ pub struct AnnotateArgs {
     /// Grid extent across, centred on the optical axis, metres [default: 4].
     #[arg(long)]
     grid_width: Option<f32>,
-    /// Camera height above the floor, metres: scales monocular depth's plane, and is the floor
-    /// when no plane was fitted [default: 0.6].
+    /// Camera height above the floor, metres (the node's `camera_height`): with
+    /// --camera-pitch / --camera-roll the camera's mount; it scales monocular depth, is the
+    /// floor when no plane was fitted, and bounds the fitted plane. Any of the three makes the
+    /// mount known [default: none, 0.6 m assumed, fitted planes smoothed over frames].
     #[arg(long)]
     camera_height: Option<f32>,
-    /// Downward camera pitch, degrees, used when no plane was fitted [default: 0].
+    /// Downward pitch of the optical axis, degrees [default: none, 0 assumed].
     #[arg(long)]
     camera_pitch: Option<f32>,
+    /// Roll about the optical axis, degrees, positive with the image's right side down
+    /// [default: none, 0 assumed].
+    #[arg(long)]
+    camera_roll: Option<f32>,
+    /// Largest angle between a fitted floor plane and a known mount's, degrees [default: 8].
+    #[arg(long)]
+    plane_tolerance_deg: Option<f64>,
+    /// Also write /freespace/points (organized sensor_msgs/PointCloud2, the node's ~/points;
+    /// 12 bytes a pixel, so 3.7 MB a 640x480 frame without --decimation).
+    #[arg(long)]
+    points: bool,
+    /// Keep one pixel in N x N for /freespace/mask, /freespace/confidence and /freespace/points
+    /// (the node's `decimation`) [default: 1].
+    #[arg(long)]
+    decimation: Option<usize>,
+    /// Points farther than this from the camera are NaN, metres [default: 5].
+    #[arg(long)]
+    max_range: Option<f32>,
     /// Largest image/depth stamp difference for a pair, ms.
     #[arg(long, default_value_t = 50.0)]
     sync_tolerance_ms: f64,
     /// Parallel workers, each with its own models. Every frame is labelled, in order.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
-    /// auto: the labeller with the policy's models (as `freespace label`); model: a segmenter.
-    #[arg(long, value_enum, default_value = "auto")]
-    method: Method,
+    /// auto: the labeller with the policy's models (as `freespace label`); model: a segmenter
+    /// [default: auto, the node's default].
+    #[arg(long, value_enum)]
+    method: Option<Method>,
     /// Segmenter folder for --method model [default: the first segmenter in the models dir].
     #[arg(long)]
     segmenter: Option<PathBuf>,
@@ -103,10 +124,11 @@ pub struct AnnotateArgs {
     /// Run the semantic prior once (no mirrored second run).
     #[arg(long)]
     no_flip: bool,
-    /// Speed/accuracy profile: `default` (as `freespace label`) or `realtime` (the ROS 2
-    /// node's default; as `freespace label --profile realtime`).
-    #[arg(long, default_value = "default", value_parser = parse_profile)]
-    profile: Profile,
+    /// Speed/accuracy profile: `realtime` (the ROS 2 node's default, so the log reproduces the
+    /// live node; as `freespace label --profile realtime`) or `default` (as `freespace label`)
+    /// [default: realtime].
+    #[arg(long, value_parser = parse_profile)]
+    profile: Option<Profile>,
     /// Pixel cap per frame.
     #[arg(long, default_value_t = 40_000_000)]
     max_pixels: usize,
@@ -133,11 +155,18 @@ impl AnnotateArgs {
             grid_resolution: self.grid_resolution.unwrap_or(d.grid_resolution),
             grid_length: self.grid_length.unwrap_or(d.grid_length),
             grid_width: self.grid_width.unwrap_or(d.grid_width),
-            camera_height: self.camera_height.unwrap_or(d.camera_height),
-            camera_pitch: self.camera_pitch.unwrap_or(d.camera_pitch),
+            camera_height: self.camera_height,
+            camera_pitch: self.camera_pitch,
+            camera_roll: self.camera_roll,
+            plane_tolerance_deg: self.plane_tolerance_deg.unwrap_or(d.plane_tolerance_deg),
+            points: self.points,
+            decimation: self.decimation.unwrap_or(d.decimation),
+            max_range: self.max_range.unwrap_or(d.max_range),
+            // The recorded log has no live TF tree: the mount comes from the flags.
+            tf: false,
             sync_tolerance_ms: self.sync_tolerance_ms,
             namespace: self.namespace.clone(),
-            method: self.method,
+            method: self.method.unwrap_or(d.method),
             segmenter: self.segmenter.clone(),
             models: Some(self.models.dir()),
             workers: self.jobs,
@@ -152,7 +181,7 @@ impl AnnotateArgs {
             features: self.features.clone(),
             work_size: self.work_size,
             no_flip: self.no_flip,
-            profile: self.profile,
+            profile: self.profile.unwrap_or(d.profile),
             ..Params::default()
         };
         Ok(AnnotateConfig { logs: self.logs.clone(), out: self.out.clone(), image_topic: self.image_topic.clone(), params })
@@ -179,6 +208,16 @@ pub fn run(a: AnnotateArgs) -> Result<bool> {
     let report = annotate(&cfg, &mut progress)?;
     bar.finish_and_clear();
     let rejected: u64 = report.rejected.values().sum();
+    let defaults = Params::default();
+    println!(
+        "labelled with {}{}",
+        report.engine,
+        if a.method.is_none() && a.profile.is_none() && a.segmenter.is_none() {
+            format!(" (the ROS 2 node's defaults: method {:?}, profile {}; --profile default gives freespace label's masks)", defaults.method, defaults.profile).to_lowercase()
+        } else {
+            String::new()
+        }
+    );
     println!(
         "{} frames annotated of {} ({:.2} frames/s), {} rejected{}, {} without depth, {} failed; {} messages copied, {} written to {}",
         report.annotated,
