@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{annotate, eval, label, models, onnx, positives, predict, self_train, serve, train};
+use cmd::{annotate, eval, fleet, label, merge, models, onnx, positives, predict, self_train, serve, train};
 
 #[derive(Parser)]
 #[command(
@@ -25,6 +25,9 @@ enum Command {
     Label(label::LabelArgs),
     /// Score predicted masks against ground truth: CSV, summary, HTML report.
     Eval(eval::EvalArgs),
+    /// Combine the per-shard run logs of label or eval (`label-log.<I>-of-<N>.json`)
+    /// into one report: counts, failures, per-stage timings, eval's mean and pooled IoU.
+    Merge(merge::MergeArgs),
     /// Pick traversable training frames out of robot logs (ROS 1 .bag, ROS 2 .mcap) with the
     /// paper's rules; without topic flags, list the topics and suggest which to use.
     Positives(positives::PositivesArgs),
@@ -78,13 +81,10 @@ fn exit_quietly_on_broken_pipe() {
 fn main() -> Result<()> {
     exit_quietly_on_broken_pipe();
     match Cli::parse().command {
-        Command::Label(a) => {
-            if !label::label(a)? {
-                std::process::exit(1);
-            }
-            Ok(())
-        }
-        Command::Eval(a) => eval::eval(a),
+        // Exit codes for batch engines (freespace_batch::exit): 1 items failed, 2 usage, 3 storage.
+        Command::Label(a) => fleet::finish(label::label(a)),
+        Command::Merge(a) => fleet::finish(merge::run(a)),
+        Command::Eval(a) => fleet::finish(eval::eval(a).map(|()| true)),
         Command::Positives(a) => positives::run(a),
         // Errors are one line (the file, what is there, the fix); exit 2 as `positives`.
         Command::Annotate(a) => match annotate::run(a) {

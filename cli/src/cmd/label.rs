@@ -1,32 +1,45 @@
 //! `freespace label`: argument parsing and the binary-edge glue (progress bar, files, exit code)
 //! over [`freespace_labeller::batch`]. The labeller configuration comes from
-//! [`freespace_labeller::policy`], as for `serve`.
+//! [`freespace_labeller::policy`], as for `serve`. Inputs and outputs are local folders or
+//! object-store URLs ([`freespace_batch::store`]); `--shard I/N` (or the engine's environment)
+//! picks this process's photos; work goes in chunks: photos of a chunk are downloaded (the next
+//! chunk's while this one is labelled), labelled into a scratch folder, and each output is
+//! published create-only, so a killed shard rerun redoes at most one chunk and never duplicates
+//! or truncates an output.
 
-use std::path::PathBuf;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::Args;
+use freespace_batch::runlog;
+use freespace_batch::{Location, ShardSpec, Written};
 use freespace_core::pipeline::Mode;
-use freespace_labeller::batch::{collect_images, label_batch, BatchOptions};
-use freespace_labeller::eval::write_file;
+use freespace_labeller::batch::{label_batch, BatchOptions};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice, Profile};
 use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{json, Value};
 
+use super::fleet::{self, Fleet, FleetArgs, Transient, Usage};
 use super::ModelsDir;
 
 /// `freespace label`.
 #[derive(Debug, Args)]
 pub struct LabelArgs {
-    /// Photos: files or folders (PNG, JPEG).
+    /// Photos: files, folders or object-store prefixes (PNG, JPEG; s3://, gs://, az://,
+    /// abfs[s]://, http(s):// files, file://; a prefix's direct children).
     #[arg(required = true)]
-    images: Vec<PathBuf>,
-    /// Output folder for masks (`<stem>.png`, 0 = not free, 255 = free, input resolution).
+    images: Vec<String>,
+    /// Output folder or object-store prefix for masks (`<stem>.png`, 0 = not free, 255 = free,
+    /// input resolution) and the run log (`label-log.json`, `label-log.<I>-of-<N>.json` for a shard).
     #[arg(long)]
-    out: PathBuf,
-    /// Sensor depth folder: 16-bit grayscale PNG in millimetres (0 = no reading), `<stem>.png`,
-    /// aligned with the photos; replaces the depth model. Other PNGs (8-bit) are that photo's error.
+    out: String,
+    /// Sensor depth folder or prefix: 16-bit grayscale PNG in millimetres (0 = no reading),
+    /// `<stem>.png`, aligned with the photos; replaces the depth model. Other PNGs (8-bit) are
+    /// that photo's error.
     #[arg(long)]
-    depth_dir: Option<PathBuf>,
+    depth_dir: Option<String>,
     /// Depth model folder name in the models directory ("none" for RGB-only). Default: the
     /// policy's (`pydnet_indoor_int8` with a semantic prior, the float `pydnet_indoor` without
     /// one or on a CPU without VNNI; none in the Tsutsui mode).
@@ -56,9 +69,9 @@ pub struct LabelArgs {
     /// parameters: missing fields keep the mode's values).
     #[arg(long)]
     params: Option<PathBuf>,
-    /// Folder for overlay pictures.
+    /// Folder or prefix for overlay pictures.
     #[arg(long)]
-    overlays: Option<PathBuf>,
+    overlays: Option<String>,
     /// Also write the free-space probability p the labeller decided each pixel on: 16-bit
     /// grayscale PNG, value = round(p · 65535), the photo's size, `<stem>.png`. The default mode
     /// with a semantic prior writes its fused per-pixel score (the mask is it thresholded at
@@ -66,9 +79,11 @@ pub struct LabelArgs {
     /// write the mask itself (0 or 65535). A photo whose mask exists but not its probability is
     /// labelled again. `freespace train --masks DIR --soft` trains on them.
     #[arg(long, value_name = "DIR")]
-    probabilities: Option<PathBuf>,
+    probabilities: Option<String>,
     #[command(flatten)]
     models: ModelsDir,
+    #[command(flatten)]
+    fleet: FleetArgs,
     /// Parallel workers, each with its own model sessions.
     #[arg(long, default_value_t = 1)]
     jobs: usize,
@@ -152,10 +167,28 @@ pub struct LabelIo {
     pub force: bool,
 }
 
-/// Runs `freespace label`; returns whether every image succeeded.
+/// One `label` run's locations (URLs or paths), as given.
+struct LabelJob {
+    images: Vec<String>,
+    out: String,
+    depth_dir: Option<String>,
+    overlays: Option<String>,
+    probabilities: Option<String>,
+    models_dir: PathBuf,
+    jobs: usize,
+    force: bool,
+}
+
+fn path_string(p: &Path) -> String {
+    p.to_string_lossy().into_owned()
+}
+
+/// Runs `freespace label`; returns whether every image succeeded. Errors before any work are
+/// [`Usage`] (exit 2), storage failures mid-run [`Transient`] (exit 3).
 pub fn label(a: LabelArgs) -> Result<bool> {
-    let req = a.request()?;
-    let io = LabelIo {
+    let req = a.request().map_err(|e| Usage(format!("{e:#}")))?;
+    let fleet = Fleet::new(&a.fleet, "label")?;
+    let job = LabelJob {
         images: a.images,
         out: a.out,
         depth_dir: a.depth_dir,
@@ -165,61 +198,316 @@ pub fn label(a: LabelArgs) -> Result<bool> {
         jobs: a.jobs,
         force: a.force,
     };
-    run_label(&io, &req)
+    run_job(&job, &req, &fleet)
 }
 
 /// Labels `io`'s photos as `req` asks (the policy resolves the models and parameters; whether
 /// sensor depth is given follows `io.depth_dir`); returns whether every image succeeded.
+/// Local folders, one shard of one.
 pub fn run_label(io: &LabelIo, req: &LabelRequest) -> Result<bool> {
-    let req = LabelRequest { sensor_depth: io.depth_dir.is_some(), ..req.clone() };
-    let resolved = labeller_config(&io.models_dir, &req)?;
+    let fleet = Fleet::new(&FleetArgs { shard: Some(ShardSpec::ALL.to_string()), scratch: None, chunk: 32 }, "label")?;
+    let job = LabelJob {
+        images: io.images.iter().map(|p| path_string(p)).collect(),
+        out: path_string(&io.out),
+        depth_dir: io.depth_dir.as_deref().map(path_string),
+        overlays: io.overlays.as_deref().map(path_string),
+        probabilities: io.probabilities.as_deref().map(path_string),
+        models_dir: io.models_dir.clone(),
+        jobs: io.jobs,
+        force: io.force,
+    };
+    run_job(&job, req, &fleet)
+}
+
+/// One listed photo: its input and file name.
+#[derive(Debug, Clone)]
+struct Item {
+    input: usize,
+    name: String,
+    /// The photo as a URL or path (the run log's `image`).
+    source: String,
+}
+
+/// Where a chunk's outputs are written before they are published: beside a local output (same
+/// file system, so publishing is a hard link) or in the scratch folder for an object store.
+fn stage_dir(loc: &Location, fleet: &Fleet, tag: &str) -> Result<PathBuf> {
+    match loc.local() {
+        Some(p) => {
+            let d = p.join(format!(".freespace-tmp-{}-{}", fleet.shard.suffix(), std::process::id()));
+            if d.exists() {
+                std::fs::remove_dir_all(&d)?;
+            }
+            std::fs::create_dir_all(&d).with_context(|| format!("cannot create {}", d.display()))?;
+            Ok(d)
+        }
+        None => fleet.dir(tag),
+    }
+}
+
+/// The photos of every input, sorted by their URL or path: a local file as itself, a folder's
+/// or prefix's PNG and JPEG files (direct children).
+fn list_inputs(inputs: &[Location]) -> Result<Vec<Item>> {
+    let mut items = Vec::new();
+    for (k, loc) in inputs.iter().enumerate() {
+        match loc {
+            Location::Local(p) if !p.exists() => {
+                return Err(Usage(format!("{} does not exist; pass photo files, folders or object-store prefixes", p.display())).into());
+            }
+            Location::Local(p) if !p.is_dir() => {
+                let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                items.push(Item { input: k, name, source: path_string(p) });
+            }
+            _ => {
+                for e in loc.list(&["png", "jpg", "jpeg"]).map_err(Usage::from)? {
+                    items.push(Item { input: k, source: loc.join_display(&e.name), name: e.name });
+                }
+            }
+        }
+    }
+    items.sort_by(|a, b| a.source.cmp(&b.source));
+    Ok(items)
+}
+
+/// Local paths of a chunk's photos: local inputs as they are, object-store ones downloaded into
+/// `dir` (up to 8 at once, on the I/O runtime: the caller labels the previous chunk meanwhile).
+fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf) -> tokio::task::JoinHandle<Vec<Result<PathBuf, String>>> {
+    let plan: Vec<(Option<PathBuf>, Option<(freespace_batch::store::Remote, String, PathBuf)>)> = chunk
+        .iter()
+        .map(|it| match &inputs[it.input] {
+            Location::Local(p) if p.is_dir() => (Some(p.join(&it.name)), None),
+            Location::Local(p) => (Some(p.clone()), None),
+            Location::Remote(r) => (None, Some((r.clone(), it.name.clone(), dir.join(it.input.to_string())))),
+        })
+        .collect();
+    fleet.stores.spawn(async move {
+        let mut out = Vec::with_capacity(plan.len());
+        let mut remote = Vec::new();
+        for (i, (local, rem)) in plan.into_iter().enumerate() {
+            match (local, rem) {
+                (Some(p), _) => out.push(Ok(p)),
+                (None, Some((r, name, d))) => {
+                    out.push(Err(String::new()));
+                    remote.push((i, r, name, d));
+                }
+                (None, None) => out.push(Err("no source".into())),
+            }
+        }
+        let fetches = remote.into_iter().map(|(i, r, name, d)| async move {
+            if let Err(e) = tokio::fs::create_dir_all(&d).await {
+                return (i, Err(format!("{}: {e}", d.display())));
+            }
+            (i, r.download_many(vec![name], d).await.pop().unwrap_or_else(|| Err(freespace_batch::StoreError::Config("nothing fetched".into()))).map_err(|e| e.to_string()))
+        });
+        use futures::StreamExt as _;
+        let done: Vec<(usize, Result<PathBuf, String>)> = futures::stream::iter(fetches).buffer_unordered(8).collect().await;
+        for (i, r) in done {
+            out[i] = r;
+        }
+        out
+    })
+}
+
+fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
+    let t0 = Instant::now();
+    let req = LabelRequest { sensor_depth: job.depth_dir.is_some(), ..req.clone() };
+    let resolved = labeller_config(&job.models_dir, &req).map_err(|e| Usage(e.to_string()))?;
     if let Some(w) = &resolved.warning {
         eprintln!("warning: {w}");
     }
-    let images = collect_images(&io.images).context("listing the input photos")?;
-    if images.is_empty() {
-        bail!("no PNG or JPEG photos found in {:?}", io.images);
+    let inputs: Vec<Location> = job.images.iter().map(|s| fleet.location(s)).collect::<Result<_>>()?;
+    let out = fleet.location(&job.out)?;
+    let overlays = job.overlays.as_deref().map(|s| fleet.location(s)).transpose()?;
+    let probs = job.probabilities.as_deref().map(|s| fleet.location(s)).transpose()?;
+    let depth = job.depth_dir.as_deref().map(|s| fleet.location(s)).transpose()?;
+    let tag = fleet.shard.suffix();
+    // Every check before any work: the outputs writable, the inputs listable.
+    out.check_writable(&tag).map_err(Usage::from)?;
+    for o in overlays.iter().chain(&probs) {
+        o.check_writable(&tag).map_err(Usage::from)?;
     }
-    std::fs::create_dir_all(&io.out).with_context(|| format!("cannot create the output folder {}", io.out.display()))?;
-    if let Some(o) = &io.overlays {
-        std::fs::create_dir_all(o).with_context(|| format!("cannot create the overlay folder {}", o.display()))?;
+    if let Some(d) = &depth {
+        d.check_readable().map_err(Usage::from)?;
     }
-    if let Some(o) = &io.probabilities {
-        std::fs::create_dir_all(o).with_context(|| format!("cannot create the probability folder {}", o.display()))?;
+    let items = list_inputs(&inputs)?;
+    if items.is_empty() {
+        return Err(Usage(format!(
+            "no PNG or JPEG photos found in {}; check the folder or prefix (a prefix lists its direct children only)",
+            job.images.join(", ")
+        ))
+        .into());
     }
-    let opts = BatchOptions {
-        images,
-        out: io.out.clone(),
-        depth_dir: io.depth_dir.clone(),
-        overlays: io.overlays.clone(),
-        probabilities: io.probabilities.clone(),
-        force: io.force,
-        jobs: io.jobs,
-    };
-    let bar = ProgressBar::new(opts.images.len() as u64);
+    let mine: Vec<Item> = items.into_iter().filter(|it| fleet.shard.owns(&it.name)).collect();
+    let log_name = fleet.shard.file_name("label-log", "json");
+    let existing = out.names().map_err(Usage::from)?;
+    let prob_existing = probs.as_ref().map(|p| p.names()).transpose().map_err(Usage::from)?;
+    let previous: BTreeMap<String, Value> = fleet
+        .previous_log(&out, &log_name)
+        .and_then(|v| v["images"].as_array().cloned())
+        .into_iter()
+        .flatten()
+        .filter(|e| e["status"] == "labelled")
+        .filter_map(|e| Some((e["image"].as_str()?.to_string(), e)))
+        .collect();
+    let mut entries: BTreeMap<String, Value> = BTreeMap::new();
+    let mut todo = Vec::new();
+    for it in &mine {
+        let png = format!("{}.png", fleet::stem(&it.name));
+        let done = existing.contains(&png) && prob_existing.as_ref().is_none_or(|p| p.contains(&png));
+        if done && !job.force {
+            let e = previous.get(&it.source).cloned().unwrap_or_else(|| json!({ "image": it.source, "status": "skipped", "error": null }));
+            entries.insert(it.source.clone(), e);
+        } else {
+            todo.push(it.clone());
+        }
+    }
+    let bar = ProgressBar::new(todo.len() as u64);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed} elapsed, ETA {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let log = label_batch(&io.models_dir, resolved, &opts, &|done, _| bar.set_position(done as u64))
-        .context("loading the models (run scripts/setup.sh, or pass --models DIR)")?;
+    let stage_out = stage_dir(&out, fleet, "out")?;
+    let stage_ovl = overlays.as_ref().map(|o| stage_dir(o, fleet, "overlays")).transpose()?;
+    let stage_prob = probs.as_ref().map(|o| stage_dir(o, fleet, "probabilities")).transpose()?;
+    let depth_local = match &depth {
+        Some(Location::Local(p)) => Some(p.clone()),
+        Some(Location::Remote(_)) => Some(fleet.dir("depth")?),
+        None => None,
+    };
+    let mut header = json!({ "config": resolved.config, "models_dir": job.models_dir, "notes": resolved.notes });
+    let mut transient = Vec::new();
+    let mut notes_shown = false;
+    let chunks: Vec<&[Item]> = todo.chunks(fleet.chunk).collect();
+    let mut next = chunks.first().map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join("in-0")));
+    let mut done_before = 0usize;
+    let write_log = |entries: &BTreeMap<String, Value>, header: &Value, finished: bool| -> Result<()> {
+        let images: Vec<Value> = entries.values().cloned().collect();
+        let mut log = header.clone();
+        log["command"] = json!("label");
+        log["shard"] = json!(fleet.shard);
+        log["inputs"] = json!(job.images);
+        log["output"] = json!(out.display());
+        log["counts"] = json!(runlog::counts(&images));
+        log["wall_s"] = json!(t0.elapsed().as_secs_f64());
+        log["finished"] = json!(finished);
+        log["images"] = Value::Array(images);
+        fleet::write_log(&out, &log_name, &log)
+    };
+    for (ci, chunk) in chunks.iter().enumerate() {
+        let Some(handle) = next.take() else { break };
+        let fetched = fleet.stores.block_on(handle).unwrap_or_default();
+        next = chunks.get(ci + 1).map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join(format!("in-{}", ci + 1))));
+        // Sensor depth of the chunk (object store: fetched now; a missing one is that photo's error).
+        if let (Some(Location::Remote(_)), Some(d)) = (&depth, &depth_local) {
+            for it in chunk.iter() {
+                let png = format!("{}.png", fleet::stem(&it.name));
+                let _ = depth.as_ref().map(|l| l.download(&png, &d.join(&png)));
+            }
+        }
+        let mut paths = Vec::new();
+        let mut ran = Vec::new();
+        for (it, f) in chunk.iter().zip(fetched) {
+            match f {
+                Ok(p) => {
+                    paths.push(p);
+                    ran.push(it.clone());
+                }
+                Err(e) => {
+                    entries.insert(it.source.clone(), json!({ "image": it.source, "status": "failed", "error": format!("reading the photo: {e}") }));
+                }
+            }
+        }
+        let opts = BatchOptions {
+            images: paths,
+            out: stage_out.clone(),
+            depth_dir: depth_local.clone(),
+            overlays: stage_ovl.clone(),
+            probabilities: stage_prob.clone(),
+            force: true,
+            jobs: job.jobs,
+        };
+        let log = label_batch(&job.models_dir, resolved.clone(), &opts, &|done, _| bar.set_position((done_before + done) as u64))
+            .map_err(|e| Usage(format!("loading the models: {e} (run scripts/setup.sh, or pass --models DIR)")))?;
+        done_before += chunk.len();
+        if !notes_shown {
+            for n in &log.notes {
+                eprintln!("note: {n}");
+            }
+            notes_shown = true;
+        }
+        header = json!({ "config": log.config, "models_dir": log.models_dir, "notes": log.notes });
+        for (it, img) in ran.iter().zip(&log.images) {
+            let mut e = serde_json::to_value(img)?;
+            e["image"] = json!(it.source);
+            if img.status == "labelled" {
+                let png = format!("{}.png", fleet::stem(&it.name));
+                // The probability and overlay before the mask: the mask is what a resumed run checks.
+                let mut publish = Vec::new();
+                if let (Some(p), Some(d)) = (&probs, &stage_prob) {
+                    publish.push((p, d.join(&png)));
+                }
+                if let (Some(o), Some(d)) = (&overlays, &stage_ovl) {
+                    publish.push((o, d.join(&png)));
+                }
+                publish.push((&out, stage_out.join(&png)));
+                for (loc, file) in publish {
+                    let r = loc.put_file(&png, &file, job.force);
+                    let _ = std::fs::remove_file(&file);
+                    match r {
+                        Ok(Written::Created) => {}
+                        Ok(Written::Existed) if std::ptr::eq(loc, &out) => {
+                            e["status"] = json!("skipped");
+                            e["note"] = json!("another try wrote this mask first; kept it");
+                        }
+                        Ok(Written::Existed) => {}
+                        Err(err) => {
+                            e["status"] = json!("failed");
+                            e["error"] = json!(format!("writing {}: {err}", loc.join_display(&png)));
+                            transient.push(err.to_string());
+                            break;
+                        }
+                    }
+                }
+            }
+            entries.insert(it.source.clone(), e);
+        }
+        for p in &opts.images {
+            if p.starts_with(fleet.scratch.path()) {
+                let _ = std::fs::remove_file(p);
+            }
+        }
+        write_log(&entries, &header, false)?;
+    }
     bar.finish_and_clear();
-    for n in &log.notes {
-        eprintln!("note: {n}");
+    for d in [Some(&stage_out), stage_ovl.as_ref(), stage_prob.as_ref()].into_iter().flatten() {
+        if !d.starts_with(fleet.scratch.path()) {
+            let _ = std::fs::remove_dir_all(d);
+        }
     }
-    let path = io.out.join("label-log.json");
-    write_file(&path, serde_json::to_string_pretty(&log)?.as_bytes())?;
-    let labelled: Vec<_> = log.images.iter().filter(|i| i.status == "labelled").collect();
-    let mean_ms = labelled.iter().filter_map(|i| i.timings.map(|t| t.total_ms)).sum::<f64>() / labelled.len().max(1) as f64;
-    for i in log.images.iter().filter(|i| i.status == "failed") {
-        eprintln!("failed: {}: {}", i.image.display(), i.error.as_deref().unwrap_or("?"));
+    write_log(&entries, &header, true)?;
+    let path = out.join_display(&log_name);
+    let all: Vec<&Value> = entries.values().collect();
+    let labelled: Vec<&&Value> = all.iter().filter(|e| e["status"] == "labelled").collect();
+    // This run's work: the photos it labelled; entries of photos whose outputs existed (skipped
+    // now, or labelled by an earlier run of this shard and kept in its log) count as skipped.
+    let ran: BTreeSet<&str> = todo.iter().map(|it| it.source.as_str()).collect();
+    let now: Vec<&&&Value> = labelled.iter().filter(|e| e["image"].as_str().is_some_and(|i| ran.contains(i))).collect();
+    let ms: Vec<f64> = now.iter().filter_map(|e| e["timings"]["total_ms"].as_f64()).collect();
+    let mean_ms = if ms.is_empty() { 0.0 } else { ms.iter().sum::<f64>() / ms.len() as f64 };
+    for e in all.iter().filter(|e| e["status"] == "failed") {
+        eprintln!("failed: {}: {}", e["image"].as_str().unwrap_or("?"), e["error"].as_str().unwrap_or("?"));
     }
-    println!(
-        "{} labelled ({mean_ms:.0} ms per image), {} skipped (outputs existed), {} failed; log: {}",
-        labelled.len(),
-        log.images.iter().filter(|i| i.status == "skipped").count(),
-        log.failed(),
-        path.display()
-    );
-    Ok(log.failed() == 0)
+    let failed = all.iter().filter(|e| e["status"] == "failed").count();
+    let kept = all.iter().filter(|e| e["status"] == "skipped").count() + (labelled.len() - now.len());
+    let shard = if fleet.shard.count > 1 { format!("shard {}: ", fleet.shard) } else { String::new() };
+    println!("{shard}{} labelled ({mean_ms:.0} ms per image), {kept} skipped (outputs existed), {failed} failed; log: {path}", now.len());
+    if !transient.is_empty() {
+        let unique: BTreeSet<&String> = transient.iter().collect();
+        return Err(Transient(format!(
+            "{} outputs could not be written ({}); rerun the shard to resume",
+            transient.len(),
+            unique.into_iter().next().map(String::as_str).unwrap_or("")
+        ))
+        .into());
+    }
+    Ok(failed == 0)
 }

@@ -3,7 +3,9 @@
 
 pub mod annotate;
 pub mod eval;
+pub mod fleet;
 pub mod label;
+pub mod merge;
 pub mod models;
 pub mod onnx;
 pub mod positives;
