@@ -89,12 +89,13 @@ spec:
             - name: http
               containerPort: 8080
               protocol: TCP
-          # Requests from the load measurement (server/README.md): 2 workers keep both cores
-          # busy; peak RSS 460 MiB with the int8 models, ~600 MiB with the float ones.
+          # From the load measurements (server/README.md): 2 workers keep both cores busy;
+          # peak RSS under 16 clients 460 MiB with the int8 models, 830-845 MiB with the float
+          # ones (a CPU without VNNI, 2026-12-22).
           resources:
             requests:
               cpu: "2"
-              memory: 768Mi
+              memory: 1Gi
             limits:
               memory: 1536Mi
           livenessProbe:

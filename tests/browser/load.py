@@ -9,9 +9,18 @@
    and the server's own split (label stages vs worker vs whole request) = HTTP overhead;
 4. wrk: --clients connections for --duration s (zero non-2xx expected), throughput, p99, peak RSS;
 5. overload: a server with --workers 1 --queue 2 under 32 connections: 503s, bounded RSS.
+
+  python3 tests/browser/load.py --replicas 1,2,3 [--duration 30] [--clients 16]
+
+instead runs the replicas measurement: for each count, that many servers (--workers each) behind
+HAProxy (Debian's `haproxy`, leastconn, health checks on GET /readyz, `retries` + `redispatch`),
+wrk through the balancer: throughput, p50/p99, non-2xx, requests per replica (their own
+/metrics), peak RSS per replica, distinct request ids across replicas; then one replica with
+--workers 1 --queue 1 behind the balancer under 8 concurrent clients: the 503s keep their
+Retry-After and x-request-id through it. Writes tests/browser/out/load/replicas.json.
 Only 127.0.0.1 is contacted.
 """
-import argparse, http.client, json, os, re, subprocess, sys, tempfile, time, uuid
+import argparse, http.client, json, os, re, socket, subprocess, sys, tempfile, time, uuid
 
 REPO = os.path.abspath(os.path.join(os.path.dirname(__file__), "../.."))
 BIN = os.environ.get("FREESPACE_BIN", os.path.join(REPO, "target/release/freespace"))
@@ -116,12 +125,141 @@ def metric(port, name):
     return {m.group(1): float(m.group(2)) for m in re.finditer(rf"^{name}(\S*) (\S+)$", text, re.M)}
 
 
+HAPROXY_PORT = 18089
+
+
+def haproxy(ports):
+    """HAProxy in front of 127.0.0.1:ports, on HAPROXY_PORT; returns the process once every
+    backend passes its /readyz check (the stats socket says so)."""
+    os.makedirs(OUT, exist_ok=True)
+    cfg = os.path.join(OUT, "haproxy.cfg")
+    sock = os.path.join(OUT, "haproxy.sock")
+    servers = "\n".join(f"    server r{i} 127.0.0.1:{p} check inter 1s fall 2 rise 1" for i, p in enumerate(ports))
+    with open(cfg, "w") as f:
+        f.write(f"""global
+    maxconn 4096
+    stats socket {sock} mode 600 level admin
+defaults
+    mode http
+    timeout connect 5s
+    timeout client 180s
+    timeout server 180s
+    retries 2
+    option redispatch
+frontend fe
+    bind 127.0.0.1:{HAPROXY_PORT}
+    default_backend replicas
+backend replicas
+    balance leastconn
+    option httpchk
+    http-check send meth GET uri /readyz
+    http-check expect status 200
+{servers}
+""")
+    subprocess.run(["haproxy", "-c", "-q", "-f", cfg], check=True)
+    p = subprocess.Popen(["haproxy", "-db", "-f", cfg], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.time()
+    while True:
+        out = ""
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as u:
+                u.connect(sock); u.sendall(b"show stat\n")
+                while chunk := u.recv(65536):
+                    out += chunk.decode()
+        except OSError:
+            pass
+        up = [l for l in out.splitlines() if l.startswith("replicas,r") and ",UP," in l]
+        if len(up) == len(ports):
+            return p
+        if p.poll() is not None or time.time() - t0 > 120:
+            p.kill()
+            raise SystemExit(f"haproxy: {len(up)} of {len(ports)} backends up after {time.time() - t0:.0f} s:\n{out}")
+        time.sleep(0.2)
+
+
+def request_ids(port, body, ctype, n):
+    ids = []
+    for _ in range(n):
+        c = http.client.HTTPConnection("127.0.0.1", port, timeout=120)
+        c.request("GET", "/healthz")
+        r = c.getresponse(); r.read()
+        ids.append(r.getheader("x-request-id"))
+    return ids
+
+
+def overload_through_lb(models, body, ctype, lb=True):
+    """One replica, --workers 1 --queue 1, behind HAProxy (or not, for comparison); 8 concurrent
+    clients x 3 requests. A client still sending its upload when the 503 comes may see the
+    connection closed instead (the server refuses without reading the body), with or without the
+    balancer: counted as `closed_before_read`."""
+    import threading
+    srv = start(18101, models, ["--workers", "1", "--queue", "1"])
+    proxy = haproxy([18101]) if lb else None
+    port = HAPROXY_PORT if lb else 18101
+    got, closed = [], []
+    def client():
+        for _ in range(3):
+            try:
+                c = http.client.HTTPConnection("127.0.0.1", port, timeout=120)
+                c.request("POST", "/segment", body=body, headers={"Content-Type": ctype})
+                r = c.getresponse(); r.read()
+                got.append((r.status, r.getheader("retry-after"), r.getheader("x-request-id")))
+            except (ConnectionError, http.client.RemoteDisconnected) as e:
+                closed.append(type(e).__name__)
+    try:
+        ts = [threading.Thread(target=client) for _ in range(8)]
+        for t in ts: t.start()
+        for t in ts: t.join()
+    finally:
+        if proxy:
+            proxy.terminate(); proxy.wait()
+        srv.terminate(); srv.wait()
+    s503 = [g for g in got if g[0] == 503]
+    return {"through": "haproxy" if lb else "direct", "responses": len(got), "closed_before_read": len(closed),
+            "status": {str(k): sum(1 for g in got if g[0] == k) for k in sorted({g[0] for g in got})},
+            "503_with_retry_after": sum(1 for g in s503 if g[1]), "503_with_request_id": sum(1 for g in s503 if g[2])}
+
+
+def replicas(counts, models, photo, a):
+    res = {"cpus": os.cpu_count(), "workers_per_replica": a.workers, "clients": a.clients, "duration_s": a.duration,
+           "load_average_before": os.getloadavg(), "haproxy": subprocess.run(["haproxy", "-v"], capture_output=True, text=True).stdout.splitlines()[0]}
+    body, ct = multipart([("image", photo), ("method", "auto")])
+    for n in counts:
+        ports = [18091 + i for i in range(n)]
+        srvs = [start(p, models, ["--workers", str(a.workers), "--queue", "16"]) for p in ports]
+        lb = None
+        try:
+            lb = haproxy(ports)
+            ids = request_ids(HAPROXY_PORT, body, ct, 6 * n)
+            w = wrk(HAPROXY_PORT, body, ct, a.clients, a.duration)
+            r = {k: v for k, v in w.items() if k != "raw"}
+            r["per_replica_segment_requests"] = [sum(v for k, v in metric(p, "freespace_requests_total").items() if 'route="/segment"' in k) for p in ports]
+            r["per_replica_peak_rss_mb"] = [rss_kb(s.pid, "VmHWM") / 1024 for s in srvs]
+            r["request_ids_distinct"] = f"{len(set(ids))} of {len(ids)}"
+            r["request_id_tags"] = sorted({i.split("-")[0] for i in ids if i})
+            r["load_average_after"] = os.getloadavg()
+        finally:
+            if lb:
+                lb.terminate(); lb.wait()
+            for s in srvs:
+                s.terminate(); s.wait()
+        res[f"replicas_{n}"] = r
+        print(f"replicas {n}", json.dumps(r), flush=True)
+    for lb in (True, False):
+        o = overload_through_lb(models, body, ct, lb)
+        res[f"overload_{o['through']}"] = o
+        print("overload", json.dumps(o), flush=True)
+    with open(os.path.join(OUT, "replicas.json"), "w") as f:
+        json.dump(res, f, indent=2)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=int, default=60)
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument("--single", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--replicas", help="comma-separated replica counts behind HAProxy (e.g. 1,2,3): the replicas measurement only")
     a = ap.parse_args()
     fix = os.path.join(OUT, "fixtures")
     subprocess.run(["cargo", "test", "--release", "-q", "-p", "freespace-cli", "--test", "http", "--", "--ignored", "write_"],
@@ -134,6 +272,8 @@ def main():
     if not os.path.exists(os.path.join(models, "fixture_segmenter")):
         os.symlink(os.path.join(fix, "fixture_segmenter"), os.path.join(models, "fixture_segmenter"))
     photo = open(os.path.join(fix, "room.png"), "rb").read()
+    if a.replicas:
+        return replicas([int(n) for n in a.replicas.split(",")], models, photo, a)
     res = {"cpus": os.cpu_count(), "workers": a.workers}
     srv = start(18080, models, ["--workers", str(a.workers), "--queue", "16"])
     try:
