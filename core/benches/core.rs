@@ -56,5 +56,30 @@ fn align_and_cluster(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, superpixels, align_and_cluster);
+criterion_group!(benches, superpixels, align_and_cluster, cloud);
 criterion_main!(benches);
+
+/// The organized cloud of a 640×480 frame (`~/points` of the ROS 2 node): sensor depth, the
+/// floor alone (RGB only), and monocular depth with the free pixels on the floor.
+fn cloud(c: &mut Criterion) {
+    use freespace_core::cloud::{organized_points, Decimation, PointSource};
+    use freespace_core::geometry::Plane;
+    let s = frame();
+    let (n, d) = s.floor_plane_camera();
+    let plane = Plane { normal: n, d };
+    let relative = freespace_core::image::DepthMap::from_raw(640, 480, s.depth.as_slice().to_vec(), freespace_core::image::DepthScale::Relative).unwrap();
+    let mut g = c.benchmark_group("cloud_640x480");
+    for factor in [1usize, 4] {
+        let dec = Decimation::exact(640, 480, factor).unwrap();
+        g.bench_function(format!("sensor_depth_d{factor}"), |b| {
+            b.iter(|| organized_points(&dec, &s.intrinsics, PointSource::Depth { depth: black_box(&s.depth), metres_per_unit: 1.0 }, 5.0))
+        });
+        g.bench_function(format!("floor_d{factor}"), |b| b.iter(|| organized_points(&dec, &s.intrinsics, PointSource::Floor(black_box(&plane)), 5.0)));
+        g.bench_function(format!("monocular_d{factor}"), |b| {
+            b.iter(|| {
+                organized_points(&dec, &s.intrinsics, PointSource::FloorWhere { depth: black_box(&relative), metres_per_unit: 0.3, floor: &plane, on_floor: s.free.as_slice() }, 5.0)
+            })
+        });
+    }
+    g.finish();
+}

@@ -149,16 +149,6 @@ pub enum PointSource<'a> {
     },
 }
 
-/// Where the ray through pixel `(u, v)` meets `plane` (camera frame), if it descends to it.
-fn ray_on_plane(intrinsics: &Intrinsics, plane: &Plane, u: usize, v: usize) -> Option<[f32; 3]> {
-    let n = plane.normal;
-    let r = intrinsics.back_project(u as f32, v as f32, 1.0);
-    let down = n[0] * r[0] + n[1] * r[1] + n[2] * r[2];
-    // The ray descends towards the floor only when it points against the up normal.
-    let t = if down < -1e-6 { -plane.d / down } else { f32::NAN };
-    (t.is_finite() && t > 0.0).then(|| r.map(|c| c * t))
-}
-
 /// The organized cloud of one frame: `output.0 × output.1` points, row-major, `[x, y, z]` in the
 /// camera optical frame (metres), `[NaN; 3]` where there is no point. `intrinsics` are the
 /// input image's.
@@ -179,25 +169,46 @@ pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSo
             (Some(depth), metres_per_unit, Some(floor), (on_floor.len() == w * h).then_some(on_floor))
         }
     };
-    let depth = depth.map(|d| d.normalised(RELATIVE_REFERENCE_M));
+    // Relative depth is read as `DepthMap::normalised` gives it (valid median at the reference),
+    // folded into one factor instead of a copy of the map.
+    let depth = depth.filter(|d| d.width() > 0 && d.height() > 0);
+    let k = match depth {
+        Some(d) if d.scale() == crate::image::DepthScale::Relative => {
+            d.median_valid().map_or(metres_per_unit, |m| RELATIVE_REFERENCE_M / m * metres_per_unit)
+        }
+        _ => metres_per_unit,
+    };
+    // The depth pixel and the ray (z = 1) of each output column and row: the depth at its own
+    // resolution, nearest; `back_project(u, v, z) = [rx(u) z, ry(v) z, z]`.
+    let (dw, dh) = depth.map_or((1, 1), |d| (d.width(), d.height()));
+    let us: Vec<usize> = (0..ow).map(|i| d.source(i, 0).0).collect();
+    let cols: Vec<usize> = us.iter().map(|&u| (u * dw / w.max(1)).min(dw - 1)).collect();
+    let rx: Vec<f32> = us.iter().map(|&u| intrinsics.back_project(u as f32, 0.0, 1.0)[0]).collect();
+    let n = floor.map_or([0.0; 3], |f| f.normal);
+    let floor_d = floor.map_or(0.0, |f| f.d);
     for j in 0..oh {
+        let v = d.source(0, j).1;
+        let dv = (v * dh / h.max(1)).min(dh - 1);
+        let ry = intrinsics.back_project(0.0, v as f32, 1.0)[1];
+        let row = depth.map(|d| &d.as_slice()[dv * dw..(dv + 1) * dw]);
+        let free_row = on_floor.map(|m| &m[v * w..(v + 1) * w]);
         for i in 0..ow {
-            let (u, v) = d.source(i, j);
-            let use_floor = match (floor, on_floor) {
-                (Some(_), Some(m)) => m[v * w + u],
+            let use_floor = match (floor, free_row) {
+                (Some(_), Some(m)) => m[us[i]],
                 (Some(_), None) => depth.is_none(),
                 (None, _) => false,
             };
-            let p = match (use_floor, floor, &depth) {
-                (true, Some(plane), _) => ray_on_plane(intrinsics, plane, u, v).map(within),
-                (_, _, Some(depth)) if depth.width() > 0 && depth.height() > 0 => {
-                    let (dw, dh) = (depth.width(), depth.height());
-                    let du = (u * dw / w).min(dw - 1);
-                    let dv = (v * dh / h).min(dh - 1);
-                    let z = depth.get(du, dv) * metres_per_unit;
-                    DepthMap::is_valid(z).then(|| within(intrinsics.back_project(u as f32, v as f32, z)))
-                }
-                _ => None,
+            let p = if use_floor {
+                // The ray descends towards the floor only when it points against the up normal.
+                let down = n[0] * rx[i] + n[1] * ry + n[2];
+                let t = if down < -1e-6 { -floor_d / down } else { f32::NAN };
+                (t.is_finite() && t > 0.0).then(|| within([rx[i] * t, ry * t, t]))
+            } else {
+                row.and_then(|r| {
+                    let z = r[cols[i]] * k;
+                    // Invalid readings (0, NaN, ∞) have no point, as `normalised` zeroes them.
+                    DepthMap::is_valid(r[cols[i]]).then(|| within([rx[i] * z, ry * z, z])).filter(|_| DepthMap::is_valid(z))
+                })
             };
             out.push(p.unwrap_or(nan));
         }

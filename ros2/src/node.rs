@@ -344,6 +344,11 @@ impl Pubs {
     }
 }
 
+/// Degrees to one decimal without a "-0.0" for a level camera.
+fn tenth(deg: f64) -> f64 {
+    (deg * 10.0).round() / 10.0 + 0.0
+}
+
 /// The camera's mount in use: the parameters', replaced by `/tf_static`'s once it links the
 /// base frame with the camera's frame. A bad transform is a counted warning (`bad_transform`)
 /// and the parameters stay.
@@ -403,12 +408,12 @@ impl MountState {
                         "camera mount from /tf_static ({} -> {cam}): {:.3} m above the floor, pitched down {:.1} degrees, roll {:.1} degrees, {:.2} m ahead of and {:.2} m left of the base origin",
                         self.base_frame,
                         m.height_m(),
-                        m.pitch_down_deg(),
-                        m.roll_deg(),
+                        tenth(m.pitch_down_deg()),
+                        tenth(m.roll_deg()),
                         m.camera_in_base.translation_m[0],
                         m.camera_in_base.translation_m[1]
                     ));
-                    stats.set_mount(format!("tf {} -> {cam}: {:.3} m, pitch {:.1} deg, roll {:.1} deg", self.base_frame, m.height_m(), m.pitch_down_deg(), m.roll_deg()));
+                    stats.set_mount(format!("tf {} -> {cam}: {:.3} m, pitch {:.1} deg, roll {:.1} deg", self.base_frame, m.height_m(), tenth(m.pitch_down_deg()), tenth(m.roll_deg())));
                     MountInfo { mount: m, base_frame: Some(self.base_frame.clone()) }
                 }
                 Err(e) => {
@@ -737,8 +742,8 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
             _ => "from the parameters",
         },
         param_mount.height_m(),
-        param_mount.pitch_down_deg(),
-        param_mount.roll_deg(),
+        tenth(param_mount.pitch_down_deg()),
+        tenth(param_mount.roll_deg()),
         if p.tf { "; /tf_static replaces it once it has the camera frame" } else { "" },
         p.decimation,
         if p.decimation == 1 { "the input's resolution".to_string() } else { format!("1 pixel in {0}x{0}", p.decimation) },
@@ -748,8 +753,8 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         "{}: {:.3} m, pitch {:.1} deg, roll {:.1} deg",
         if param_mount.source == MountSource::Assumed { "assumed" } else { "parameters" },
         param_mount.height_m(),
-        param_mount.pitch_down_deg(),
-        param_mount.roll_deg()
+        tenth(param_mount.pitch_down_deg()),
+        tenth(param_mount.roll_deg())
     ));
     if topics.camera_info.is_none() {
         log(format!("no camera_info_topic: intrinsics from the default horizontal field of view ({} degrees)", Intrinsics::DEFAULT_HFOV_DEG));
