@@ -300,6 +300,8 @@ fn sensor_depth_cloud_is_metric_and_the_free_points_are_floor() {
             assert!(j["points_nan"].as_u64().unwrap() > 0, "{enc}: nothing beyond 3 m in a corridor scene? {j}");
         }
         assert!(stats.planes.get("fitted_metric").copied().unwrap_or(0) >= 1, "{stats:?}");
+        // The plane fitted on exact depth agrees with the known mount: never rejected.
+        assert!(stats.decisions_of("fitted") >= 2 && stats.decisions_of("rejected") == 0, "{stats:?}");
         assert_eq!(stats.warnings_total(), 0, "{stats:?}");
     }
 }
