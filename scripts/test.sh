@@ -2,11 +2,15 @@
 # The whole test suite, as CI and the Dockerfile's test stage run it:
 #   1. scripts/setup.sh (idempotent: ONNX Runtime, release build, models);
 #   2. test-only tools: the wasm32 target, the Python `rosbags` writer for robot-log fixtures,
-#      PyPI `cyclonedds` (an independent DDS implementation the ROS 2 node is tested against);
-#   3. `cargo test --workspace --release` (reuses the release build) and the wasm32 build;
+#      PyPI `cyclonedds` (an independent DDS implementation the ROS 2 node is tested against),
+#      PyPI `kubernetes-validate` (the Kubernetes schemas deploy/k8s is checked against);
+#   3. `cargo test --workspace --release --no-fail-fast` (reuses the release build: every test
+#      binary runs even when one fails) and the wasm32 build;
 #   4. the headless-Chromium end-to-end test of the browser demo (FREESPACE_SKIP_BROWSER=1 skips it);
 #   5. a summary: what ran, what was skipped and why (tests that need data or models that are not
-#      there skip with a `SKIP` line instead of failing), closing with `summary: N passed, N failed`.
+#      there skip with a `SKIP` line instead of failing), the failed tests and steps, closing with
+#      `summary: N passed, N failed, N skipped` — printed whatever failed; the exit status is then
+#      non-zero when any step failed.
 # Extra arguments go to setup.sh (e.g. --models DIR, --from DIR, --no-from, --offline); the models
 # directory chosen there is exported as FREESPACE_MODELS for the tests and the e2e server.
 set -euo pipefail
@@ -36,6 +40,12 @@ if ! "$PYTHON" -c "import cyclonedds" >/dev/null 2>&1; then
     echo "test.sh: installing Eclipse Cyclone DDS for the ROS 2 interoperability tests (PyPI)"
     "$PYTHON" -m pip install --quiet "cyclonedds==11.0.1"
 fi
+if ! "$PYTHON" -c "import kubernetes_validate, yaml" >/dev/null 2>&1; then
+    echo "test.sh: installing kubernetes-validate for the deploy/k8s schema test (PyPI)"
+    "$PYTHON" -m pip install --quiet "kubernetes-validate==1.37.0"
+fi
+# The deploy/k8s schema test (server/tests/deploy.rs) fails instead of skipping.
+export FREESPACE_REQUIRE_K8S="${FREESPACE_REQUIRE_K8S:-1}"
 # The ROS 2 node's tests against Cyclone DDS (loopback only) fail instead of skipping.
 export FREESPACE_REQUIRE_ROS2_INTEROP="${FREESPACE_REQUIRE_ROS2_INTEROP:-1}"
 
@@ -47,12 +57,17 @@ CARGO_LOG="$LOG_DIR/cargo-test.log"
 export FREESPACE_REQUIRE_ORT=1
 echo "test.sh: cargo test --workspace --release (models: $FREESPACE_MODELS; full log: $CARGO_LOG)"
 # --show-output prints what passing tests wrote, so each test's `SKIP name: why` line reaches the log.
+# A failed step is recorded and the next one runs; the summary names them and sets the exit status.
+failed_steps=()
 status=0
-cargo test --workspace --release -- --show-output 2>&1 | tee "$CARGO_LOG" \
+cargo test --workspace --release --no-fail-fast -- --show-output 2>&1 | tee "$CARGO_LOG" \
     | grep -v -E '^(---- .* stdout ----|successes:|    [A-Za-z0-9_:]+)$' || status=$?
-[[ $status -eq 0 ]] || { echo "test.sh: cargo test failed (exit $status)"; exit "$status"; }
+if [[ $status -ne 0 ]]; then
+    echo "test.sh: cargo test failed (exit $status); the other steps still run"
+    failed_steps+=("cargo test (exit $status)")
+fi
 echo "test.sh: wasm32 build of the browser bindings"
-cargo build -p freespace-wasm --target wasm32-unknown-unknown --release
+cargo build -p freespace-wasm --target wasm32-unknown-unknown --release || failed_steps+=("wasm32 build (exit $?)")
 
 # >>> HTTP server + browser demo: wasm-bindgen-cli (setup.sh), Debian chromium, playwright-core,
 # then the browser end-to-end test (tests/browser/e2e.mjs: upload a generated scene with its
@@ -69,8 +84,12 @@ if [[ "${FREESPACE_SKIP_BROWSER:-0}" != "1" ]]; then
         (cd "$REPO/tests/browser" && npm install --no-audit --no-fund)
     fi
     echo "test.sh: browser end-to-end test"
-    node "$REPO/tests/browser/e2e.mjs"
-    BROWSER="passed"
+    if node "$REPO/tests/browser/e2e.mjs"; then
+        BROWSER="passed"
+    else
+        BROWSER="FAILED (exit $?)"
+        failed_steps+=("browser e2e")
+    fi
 fi
 # <<< HTTP server + browser demo
 
@@ -88,4 +107,18 @@ if [[ $nskip -gt 0 ]]; then
     echo "test.sh: $nskip tests skipped their checks (they passed without running them), and why:"
     printf '%s\n' "$skips" | sed 's/^/  /'
 fi
+failed_tests="$(grep -E '^test .* \.\.\. FAILED$' "$CARGO_LOG" | sed -E 's/^test (.*) \.\.\. FAILED$/\1/' | sort -u || true)"
+if [[ -n "$failed_tests" ]]; then
+    echo "test.sh: failed tests (details in $CARGO_LOG):"
+    printf '%s\n' "$failed_tests" | sed 's/^/  /'
+fi
+if [[ ${#failed_steps[@]} -gt 0 ]]; then
+    echo "test.sh: failed steps: $(IFS=';'; echo "${failed_steps[*]}" | sed 's/;/; /g')"
+fi
+# A failed step without a failed test of its own (a build error, the wasm32 build, the browser
+# e2e) counts as one failure, so the summary never reads "0 failed" when a step failed.
+extra=${#failed_steps[@]}
+if [[ $status -ne 0 && -n "$failed_tests" ]]; then extra=$((extra - 1)); fi
+failed=$((failed + extra))
 echo "summary: $passed passed, $failed failed, $nskip skipped"
+[[ ${#failed_steps[@]} -eq 0 ]] || exit 1

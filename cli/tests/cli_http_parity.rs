@@ -6,7 +6,7 @@
 //!
 //! Two models directories:
 //! - an empty one (RGB-only / sensor depth only): always runs;
-//! - the installed models (`$FREESPACE_PARITY_MODELS`, else `<repo>/models`): each mode is
+//! - the installed models (`$FREESPACE_MODELS`, else `<repo>/models`): each mode is
 //!   skipped, with a message, when a model it uses is not installed, and everything is skipped
 //!   without ONNX Runtime (`FREESPACE_REQUIRE_ORT=1` makes that a failure).
 
@@ -207,18 +207,17 @@ fn label_and_segment_agree_without_models() {
     assert!(bad.is_empty(), "CLI and HTTP disagree:\n{}", bad.join("\n"));
 }
 
-/// The installed models directory, if one is set up.
+/// The installed models directory, if one is set up: the binary's own default
+/// (`$FREESPACE_MODELS`, else `<repo>/models`), as every other test reads it.
 fn installed_models() -> Option<PathBuf> {
-    let dir = std::env::var_os("FREESPACE_PARITY_MODELS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../models"));
+    let dir = freespace_labeller::models::default_models_dir();
     dir.is_dir().then_some(dir)
 }
 
 #[test]
 fn label_and_segment_agree_with_the_installed_models() {
     let Some(models) = installed_models() else {
-        eprintln!("SKIP label_and_segment_agree_with_the_installed_models: no models directory (set FREESPACE_PARITY_MODELS or run scripts/setup.sh)");
+        eprintln!("SKIP label_and_segment_agree_with_the_installed_models: no models directory (set FREESPACE_MODELS or run scripts/setup.sh)");
         return;
     };
     if !freespace_labeller::runtime::available_or_skip("label_and_segment_agree_with_the_installed_models") {
