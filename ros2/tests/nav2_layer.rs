@@ -60,7 +60,7 @@ fn run(tmp: &Path, models: &Path, domain_id: u16, params: Params, plan: Value) -
         networks: vec!["127.0.0.1".parse().unwrap()],
     })
     .unwrap();
-    let plan = json!({"domain": domain_id, "timeout_s": 60, "join_after_s": 0.5, "linger_s": 0.3,
+    let plan = json!({"domain": domain_id, "timeout_s": 60, "join_after_s": 0.5, "linger_s": 0.3, "dump_dir": tmp.join("out"),
                       "topics": {"image": "/camera/image_raw", "depth": "/camera/depth/image_raw",
                                  "camera_info": "/camera/camera_info", "mask": "/freespace/mask",
                                  "confidence": "/freespace/confidence", "points": "/freespace/points",
@@ -301,7 +301,7 @@ fn sensor_depth_cloud_is_metric_and_the_free_points_are_floor() {
         }
         assert!(stats.planes.get("fitted_metric").copied().unwrap_or(0) >= 1, "{stats:?}");
         // The plane fitted on exact depth agrees with the known mount: never rejected.
-        assert!(stats.decisions_of("fitted") >= 2 && stats.decisions_of("rejected") == 0, "{stats:?}");
+        assert!(stats.decisions.get("fitted").copied().unwrap_or(0) >= 2 && !stats.decisions.contains_key("rejected"), "{stats:?}");
         assert_eq!(stats.warnings_total(), 0, "{stats:?}");
     }
 }

@@ -74,6 +74,11 @@ def inspect(mask, conf, cloud, label_ids, plan, truth):
         return r
     data = bytes(cloud.data)
     mdata = bytes(mask.data)
+    if plan.get("dump_dir"):
+        # The joined triple as files, for a failing test to look at.
+        stem = os.path.join(plan["dump_dir"], f"{r['sec']}_{r['nanosec']}")
+        for ext, b in (("mask", mdata), ("confidence", bytes(conf.data)), ("points", data)):
+            open(f"{stem}.{ext}", "wb").write(b)
     cdata = bytes(conf.data)
     n, d = plan["floor"]["normal"], plan["floor"]["d"]
     tol = plan.get("floor_tolerance_m", 0.05)
@@ -223,6 +228,17 @@ def main():
                 joined[key] = inspect(masks.pop(key), confs.pop(key), clouds.pop(key), label_ids, plan, truths.get(key))
 
     deadline = t0 + plan["timeout_s"]
+    # Every input writer matched to the node's reader before the first frame, so that its
+    # CameraInfo and depth are there when its image is (a camera driver runs long before).
+    needed = [(topics["image"], t.Image)]
+    if any(fr.get("camera_info") for fr in plan["frames"]):
+        needed.append((topics["camera_info"], t.CameraInfo))
+    if any(fr.get("depth") for fr in plan["frames"]):
+        needed.append((topics["depth"], t.Image))
+    for topic, ty in needed:
+        w_ = writer(topic, ty)
+        while not w_.get_matched_subscriptions() and time.time() < deadline:
+            time.sleep(0.02)
     for fr in plan["frames"]:
         key = (fr["sec"], fr["nanosec"])
         while key not in joined and time.time() < deadline:
@@ -236,7 +252,8 @@ def main():
                     p=[k[i // 4 * 3 + i % 4] if i % 4 < 3 else 0.0 for i in range(12)]))
             if fr.get("depth"):
                 writer(topics["depth"], t.Image).write(image(fr["depth"], fr["sec"], fr["nanosec"], fr["frame_id"]))
-                time.sleep(0.02)
+            if fr.get("camera_info") or fr.get("depth"):
+                time.sleep(0.05)
             writer(topics["image"], t.Image).write(image(fr, fr["sec"], fr["nanosec"], fr["frame_id"]))
             t_next = time.time() + 1.0
             while time.time() < t_next and key not in joined:
