@@ -458,7 +458,8 @@ impl Location {
                 for e in std::fs::read_dir(p).map_err(err)? {
                     let e = e.map_err(err)?;
                     let name = e.file_name().to_string_lossy().into_owned();
-                    let md = e.metadata().map_err(err)?;
+                    // Follows symbolic links (a folder of links to photos lists its photos).
+                    let md = std::fs::metadata(e.path()).map_err(err)?;
                     if md.is_file() && keep(&name) && !name.starts_with('.') {
                         out.push(Entry { name, size: md.len() });
                     }
@@ -770,6 +771,13 @@ mod tests {
         std::fs::write(&f, b"file").unwrap();
         assert_eq!(l.put_file("b.png", &f, false).unwrap(), Written::Created);
         assert_eq!(l.put_file("b.png", &f, false).unwrap(), Written::Existed);
+        // A symbolic link to a file lists as the file.
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::symlink(d.path().join("a.png"), d.path().join("c.png")).unwrap();
+            assert_eq!(l.list(&["png"]).unwrap().iter().map(|e| e.name.as_str()).collect::<Vec<_>>(), ["a.png", "b.png", "c.png"]);
+            std::fs::remove_file(d.path().join("c.png")).unwrap();
+        }
         // Hidden temporaries are never listed; nothing else is left behind.
         assert_eq!(l.list(&["png"]).unwrap().iter().map(|e| e.name.as_str()).collect::<Vec<_>>(), ["a.png", "b.png"]);
         assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 3);

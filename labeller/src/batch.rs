@@ -168,34 +168,59 @@ pub fn label_batch(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<BatchLog, LabelError> {
     let jobs = opts.jobs.clamp(1, opts.images.len().max(1));
-    let Resolved { mut config, mut notes, warning } = resolved;
-    notes.extend(warning);
-    if config.threads == 0 && jobs > 1 {
-        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-        config.threads = (cores / jobs).max(1);
-    }
-    let mut labellers = Vec::new();
-    for _ in 0..jobs {
-        labellers.push(Labeller::from_models_dir(models_dir, config.clone())?);
-    }
-    let next = AtomicUsize::new(0);
-    let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<ImageLog>>> = Mutex::new(vec![None; opts.images.len()]);
-    std::thread::scope(|s| {
-        for l in labellers.iter_mut() {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, Ordering::SeqCst);
-                let Some(path) = opts.images.get(i) else { break };
-                let log = label_one(l, path, opts);
-                if let Ok(mut r) = results.lock() {
-                    r[i] = Some(log);
-                }
-                progress(done.fetch_add(1, Ordering::SeqCst) + 1, opts.images.len());
-            });
+    Ok(Workers::load(models_dir, resolved, jobs)?.label(opts, progress))
+}
+
+/// A batch's workers, one [`Labeller`] (own model sessions) each, loaded once and reused over
+/// several [`Workers::label`] calls: a chunked `freespace label` labels chunk after chunk with
+/// the same sessions instead of loading the models per chunk.
+pub struct Workers {
+    labellers: Vec<Labeller>,
+    config: LabellerConfig,
+    notes: Vec<String>,
+    models_dir: PathBuf,
+}
+
+impl Workers {
+    /// Loads `jobs` (≥ 1) labellers of the configuration the policy resolved; with more than one
+    /// and `threads` 0, the cores are divided among them.
+    pub fn load(models_dir: &Path, resolved: Resolved, jobs: usize) -> Result<Self, LabelError> {
+        let jobs = jobs.max(1);
+        let Resolved { mut config, mut notes, warning } = resolved;
+        notes.extend(warning);
+        if config.threads == 0 && jobs > 1 {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            config.threads = (cores / jobs).max(1);
         }
-    });
-    let images = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
-    Ok(BatchLog { config, models_dir: models_dir.to_path_buf(), images, notes })
+        let mut labellers = Vec::new();
+        for _ in 0..jobs {
+            labellers.push(Labeller::from_models_dir(models_dir, config.clone())?);
+        }
+        Ok(Workers { labellers, config, notes, models_dir: models_dir.to_path_buf() })
+    }
+
+    /// Labels `opts.images` on the loaded workers (`opts.jobs` is not used: the workers are
+    /// what was loaded); errors on single images are recorded in the log.
+    pub fn label(&mut self, opts: &BatchOptions, progress: &(dyn Fn(usize, usize) + Sync)) -> BatchLog {
+        let next = AtomicUsize::new(0);
+        let done = AtomicUsize::new(0);
+        let results: Mutex<Vec<Option<ImageLog>>> = Mutex::new(vec![None; opts.images.len()]);
+        std::thread::scope(|s| {
+            for l in self.labellers.iter_mut() {
+                s.spawn(|| loop {
+                    let i = next.fetch_add(1, Ordering::SeqCst);
+                    let Some(path) = opts.images.get(i) else { break };
+                    let log = label_one(l, path, opts);
+                    if let Ok(mut r) = results.lock() {
+                        r[i] = Some(log);
+                    }
+                    progress(done.fetch_add(1, Ordering::SeqCst) + 1, opts.images.len());
+                });
+            }
+        });
+        let images = results.into_inner().unwrap_or_default().into_iter().flatten().collect();
+        BatchLog { config: self.config.clone(), models_dir: self.models_dir.clone(), images, notes: self.notes.clone() }
+    }
 }
 
 #[cfg(test)]

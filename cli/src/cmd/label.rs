@@ -16,7 +16,7 @@ use clap::Args;
 use freespace_batch::runlog;
 use freespace_batch::{Location, ShardSpec, Written};
 use freespace_core::pipeline::Mode;
-use freespace_labeller::batch::{label_batch, BatchOptions};
+use freespace_labeller::batch::{BatchOptions, Workers};
 use freespace_labeller::policy::{labeller_config, LabelRequest, ModelChoice, Profile};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
@@ -307,6 +307,60 @@ fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf)
     })
 }
 
+/// One labelled photo's outputs to publish: (location, is the mask, staged file), in order.
+struct Publish {
+    source: String,
+    entry: Value,
+    png: String,
+    files: Vec<(Location, bool, PathBuf)>,
+}
+
+/// Publishes a chunk's outputs create-only (`force`: replacing); per photo its log entry and the
+/// storage error that stopped it, if any. A mask another try wrote first is kept (`skipped`).
+fn publish(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<String>)> {
+    let mut done = Vec::with_capacity(batch.len());
+    for Publish { source, mut entry, png, files } in batch {
+        let mut failure = None;
+        for (loc, is_mask, file) in files {
+            if failure.is_some() {
+                let _ = std::fs::remove_file(&file);
+                continue;
+            }
+            let r = loc.put_file(&png, &file, force);
+            let _ = std::fs::remove_file(&file);
+            match r {
+                Ok(Written::Created) => {}
+                Ok(Written::Existed) if is_mask => {
+                    entry["status"] = json!("skipped");
+                    entry["note"] = json!("another try wrote this mask first; kept it");
+                }
+                Ok(Written::Existed) => {}
+                Err(err) => {
+                    entry["status"] = json!("failed");
+                    entry["error"] = json!(format!("writing {}: {err}", loc.join_display(&png)));
+                    failure = Some(err.to_string());
+                }
+            }
+        }
+        done.push((source, entry, failure));
+    }
+    done
+}
+
+/// Waits for a chunk's publication and records its entries.
+fn finish_publish(
+    h: std::thread::JoinHandle<Vec<(String, Value, Option<String>)>>,
+    entries: &mut BTreeMap<String, Value>,
+    transient: &mut Vec<String>,
+) -> Result<()> {
+    let done = h.join().map_err(|_| Transient("the thread publishing the outputs panicked; rerun the shard to resume".into()))?;
+    for (source, entry, failure) in done {
+        transient.extend(failure);
+        entries.insert(source, entry);
+    }
+    Ok(())
+}
+
 fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     let t0 = Instant::now();
     let req = LabelRequest { sensor_depth: job.depth_dir.is_some(), ..req.clone() };
@@ -379,6 +433,8 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     let chunks: Vec<&[Item]> = todo.chunks(fleet.chunk).collect();
     let mut next = chunks.first().map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join("in-0")));
     let mut done_before = 0usize;
+    let mut workers: Option<Workers> = None;
+    let mut publishing: Option<std::thread::JoinHandle<Vec<(String, Value, Option<String>)>>> = None;
     let write_log = |entries: &BTreeMap<String, Value>, header: &Value, finished: bool| -> Result<()> {
         let images: Vec<Value> = entries.values().cloned().collect();
         let mut log = header.clone();
@@ -425,8 +481,14 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
             force: true,
             jobs: job.jobs,
         };
-        let log = label_batch(&job.models_dir, resolved.clone(), &opts, &|done, _| bar.set_position((done_before + done) as u64))
-            .map_err(|e| Usage(format!("loading the models: {e} (run scripts/setup.sh, or pass --models DIR)")))?;
+        // The models are loaded once, for the first chunk, and reused by every later one.
+        if workers.is_none() {
+            let w = Workers::load(&job.models_dir, resolved.clone(), job.jobs.clamp(1, todo.len().max(1)))
+                .map_err(|e| Usage(format!("loading the models: {e} (run scripts/setup.sh, or pass --models DIR)")))?;
+            workers = Some(w);
+        }
+        let Some(w) = workers.as_mut() else { break };
+        let log = w.label(&opts, &|done, _| bar.set_position((done_before + done) as u64));
         done_before += chunk.len();
         if !notes_shown {
             for n in &log.notes {
@@ -435,47 +497,40 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
             notes_shown = true;
         }
         header = json!({ "config": log.config, "models_dir": log.models_dir, "notes": log.notes });
-        for (it, img) in ran.iter().zip(&log.images) {
-            let mut e = serde_json::to_value(img)?;
-            e["image"] = json!(it.source);
-            if img.status == "labelled" {
-                let png = format!("{}.png", fleet::stem(&it.name));
-                // The probability and overlay before the mask: the mask is what a resumed run checks.
-                let mut publish = Vec::new();
-                if let (Some(p), Some(d)) = (&probs, &stage_prob) {
-                    publish.push((p, d.join(&png)));
-                }
-                if let (Some(o), Some(d)) = (&overlays, &stage_ovl) {
-                    publish.push((o, d.join(&png)));
-                }
-                publish.push((&out, stage_out.join(&png)));
-                for (loc, file) in publish {
-                    let r = loc.put_file(&png, &file, job.force);
-                    let _ = std::fs::remove_file(&file);
-                    match r {
-                        Ok(Written::Created) => {}
-                        Ok(Written::Existed) if std::ptr::eq(loc, &out) => {
-                            e["status"] = json!("skipped");
-                            e["note"] = json!("another try wrote this mask first; kept it");
-                        }
-                        Ok(Written::Existed) => {}
-                        Err(err) => {
-                            e["status"] = json!("failed");
-                            e["error"] = json!(format!("writing {}: {err}", loc.join_display(&png)));
-                            transient.push(err.to_string());
-                            break;
-                        }
-                    }
-                }
-            }
-            entries.insert(it.source.clone(), e);
-        }
         for p in &opts.images {
             if p.starts_with(fleet.scratch.path()) {
                 let _ = std::fs::remove_file(p);
             }
         }
-        write_log(&entries, &header, false)?;
+        let mut batch = Vec::new();
+        for (it, img) in ran.iter().zip(&log.images) {
+            let mut e = serde_json::to_value(img)?;
+            e["image"] = json!(it.source);
+            let png = format!("{}.png", fleet::stem(&it.name));
+            // The probability and overlay before the mask: the mask is what a resumed run checks.
+            let mut files = Vec::new();
+            if img.status == "labelled" {
+                if let (Some(p), Some(d)) = (&probs, &stage_prob) {
+                    files.push((p.clone(), false, d.join(&png)));
+                }
+                if let (Some(o), Some(d)) = (&overlays, &stage_ovl) {
+                    files.push((o.clone(), false, d.join(&png)));
+                }
+                files.push((out.clone(), true, stage_out.join(&png)));
+            }
+            batch.push(Publish { source: it.source.clone(), entry: e, png, files });
+        }
+        // This chunk's outputs are published while the next chunk is labelled; its entries go
+        // into the log once they are (so the log never claims an output that is not there).
+        if let Some(prev) = publishing.take() {
+            finish_publish(prev, &mut entries, &mut transient)?;
+            write_log(&entries, &header, false)?;
+        }
+        let force = job.force;
+        publishing = Some(std::thread::spawn(move || publish(batch, force)));
+    }
+    if let Some(prev) = publishing.take() {
+        finish_publish(prev, &mut entries, &mut transient)?;
     }
     bar.finish_and_clear();
     for d in [Some(&stage_out), stage_ovl.as_ref(), stage_prob.as_ref()].into_iter().flatten() {
