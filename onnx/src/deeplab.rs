@@ -717,6 +717,54 @@ pub fn export_prior(
     Ok((m, manifest))
 }
 
+/// The ADE20K DeepLab semantic prior of folder `prior_dir` as a free-space segmenter at `width ×
+/// height` (each `8k + 1`, or `16k + 1` at output stride 16) with its own weights, no training:
+/// the graph of [`export_prior`] (walkable classes grouped by log-sum-exp into `[other,
+/// walkable]` logits at stride 4, so its soft-max is the prior's summed walkable probability) and
+/// a segmenter manifest named `name` over file `file` (free class 1, `align_corners` grid, the
+/// prior's input range and padding, letterboxed). `models install` writes the fast default
+/// segmenter with it (`freespace_labeller::policy::fast_segmenter_folder`).
+pub fn export_walkable_segmenter(
+    prior_dir: &Path,
+    (width, height): (usize, usize),
+    os: OutputStride,
+    name: &str,
+    file: &str,
+) -> Result<(OnnxModel, Manifest), DeeplabExportError> {
+    let (m, prior) = export_prior(prior_dir, width, height, os, file)?;
+    let folder = prior_dir
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or("deeplabv3_ade20k");
+    // The classes `export_prior` grouped (as `open_base` reads them).
+    let classes = Manifest::load(prior_dir)
+        .ok()
+        .and_then(|p| p.semantic_prior.map(|s| s.floor_classes))
+        .unwrap_or_else(|| freespace_labeller::models::manifest::presets::ADE20K_WALKABLE.to_vec());
+    let manifest = Manifest {
+        role: Role::Segmenter,
+        file: file.into(),
+        name: Some(name.into()),
+        description: format!(
+            "{folder}'s walkable-ground classes {classes:?} as a free-space segmenter at {width}x{height} letterbox, backbone output stride {}, same weights (no training: replace it with `freespace train`); logits [1,2,{},{}] = [other, walkable], stride 4, align_corners",
+            os.pixels(),
+            deeplab::logit_size(height),
+            deeplab::logit_size(width)
+        ),
+        source: prior.source.clone(),
+        input: prior.input.clone(),
+        depth: None,
+        features: None,
+        segmenter: Some(SegmenterSpec {
+            grid: LogitGrid::AlignCorners,
+            activation: Activation::Softmax,
+            ..SegmenterSpec::new("logits", 1, 4)
+        }),
+        semantic_prior: None,
+    };
+    Ok((m, manifest))
+}
+
 /// The fine-tuning start point `freespace train --arch deeplabv3-ade` reads from a model folder
 /// (the `deeplabv3_ade20k` semantic prior that `models import` writes, or any folder whose
 /// manifest points at the ADE20K DeepLab graph).

@@ -9,7 +9,8 @@ use freespace_train::candle_core::{Device, Tensor};
 use freespace_train::deeplab::{self, DeeplabConfig};
 
 use super::deeplab::{
-    export, export_features, export_prior, manifest, read_graph, rewrite_output_stride, OutputStride,
+    export, export_features, export_prior, export_walkable_segmenter, manifest, read_graph,
+    rewrite_output_stride, OutputStride,
 };
 use crate::{data_type, Dim, OnnxModel};
 
@@ -504,4 +505,94 @@ fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
     eprintln!("twin at stride 16 vs 8: walkable decision agrees on {:.1} % of pixels", agree * 100.0);
     assert!(agree >= 0.97, "{agree}");
     assert!(export_prior(&prior_dir, 393, 289, OutputStride::Sixteen, "model.onnx").is_err());
+}
+
+/// The prior imported as `models import` writes it, in `models/deeplabv3_ade20k`.
+fn import_shared_prior(src: &Path, models: &Path) -> PathBuf {
+    let prior_dir = models.join("deeplabv3_ade20k");
+    std::fs::create_dir_all(&prior_dir).unwrap();
+    let mut imported = OnnxModel::load(src).unwrap();
+    crate::import::apply_edits("deeplabv3_ade20k", &mut imported).unwrap();
+    imported.save(&prior_dir.join("model.onnx")).unwrap();
+    presets::deeplab_prior().save(&prior_dir).unwrap();
+    prior_dir
+}
+
+/// The fast default segmenter ([`export_walkable_segmenter`], written by
+/// [`crate::import::derive_fast_segmenters`]): at 513², output stride 8 it is exactly the
+/// 513² walkable segmenter (free-space probability within 1e-3 on a landscape and a portrait
+/// scene); the derive step writes `deeplabv3_ade20k_walkable_257x193` once (257×193, stride 16, its
+/// own file), then leaves it alone, rewrites it when the prior is newer, and the policy picks it
+/// over the 513² walkable segmenter.
+#[test]
+fn shared_deeplab_fast_walkable_segmenter_is_the_walkable_segmenter_at_another_size() {
+    let name = "shared_deeplab_fast_walkable_segmenter_is_the_walkable_segmenter_at_another_size";
+    let Some(src) = shared_deeplab(name) else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let models = tmp.path();
+    let prior_dir = import_shared_prior(&src, models);
+    crate::import::derive_walkable_segmenters(models).unwrap();
+    let sc = SessionConfig::with_threads(2);
+    let mut walk = SegmenterModel::open(&models.join("deeplabv3_ade20k_walkable"), &sc).unwrap();
+    // (a) At the prior's own size and stride: the same probabilities.
+    let (m, man) =
+        export_walkable_segmenter(&prior_dir, (513, 513), OutputStride::Eight, "same", "model.onnx")
+            .unwrap();
+    // (Outside the models directory: a segmenter of another name counts as trained there.)
+    let other = tempfile::tempdir().unwrap();
+    let same = other.path().join("same");
+    m.save(&same.join("model.onnx")).unwrap();
+    man.save(&same).unwrap();
+    let mut s513 = SegmenterModel::open(&same, &sc).unwrap();
+    assert_eq!(s513.describe(), "same (513x513, float)");
+    for (seed, w, h) in [(0u64, 640usize, 480usize), (1, 480, 640)] {
+        let scene = freespace_core::scene::render(&freespace_core::scene::SceneParams {
+            seed,
+            width: w,
+            height: h,
+            ..Default::default()
+        });
+        let a = walk.predict(&scene.rgb).unwrap().probability;
+        let b = s513.predict(&scene.rgb).unwrap().probability;
+        let d = max_abs(&a, &b);
+        eprintln!("scene {seed} {w}x{h}: walkable segmenter exported at 513² vs derived, max |dP| {d:.2e}");
+        assert!(d <= 1e-3, "{d}");
+    }
+    // (b) The derive step.
+    let fast = freespace_labeller::policy::fast_segmenter_folder("deeplabv3_ade20k");
+    assert_eq!(fast, "deeplabv3_ade20k_walkable_257x193");
+    let first = crate::import::derive_fast_segmenters(models).unwrap();
+    assert!(
+        first.iter().any(|l| l.contains(&fast) && l.contains("257x193, output stride 16")),
+        "{first:?}"
+    );
+    let again = crate::import::derive_fast_segmenters(models).unwrap();
+    assert_eq!(again, vec![format!("  {fast}: present")]);
+    let fm = freespace_labeller::models::Manifest::load(&models.join(&fast)).unwrap();
+    assert_eq!(fm.file, Path::new("model.onnx"));
+    assert_eq!(
+        fm.input.size,
+        freespace_labeller::models::manifest::SizePolicy::Fixed { width: 257, height: 193 }
+    );
+    let seg = SegmenterModel::open(&models.join(&fast), &sc).unwrap();
+    assert_eq!(seg.describe(), "deeplabv3_ade20k_walkable_257x193 (257x193, float)");
+    // A prior manifest newer than its own makes it stale.
+    std::fs::File::options()
+        .write(true)
+        .open(models.join(&fast).join("manifest.toml"))
+        .unwrap()
+        .set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(3600))
+        .unwrap();
+    let redo = crate::import::derive_fast_segmenters(models).unwrap();
+    assert!(redo[0].contains("segmenter = deeplabv3_ade20k"), "{redo:?}");
+    // (c) The policy's default, with or without int8 preferred.
+    for int8 in [true, false] {
+        assert_eq!(
+            freespace_labeller::policy::find_segmenter_with(models, int8),
+            Some(models.join(&fast)),
+            "int8 {int8}"
+        );
+    }
 }

@@ -296,6 +296,77 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
     Ok(lines)
 }
 
+/// Writes the fast default segmenter beside each installed prior it has a source of
+/// ([`freespace_labeller::policy::FAST_SEGMENTER_SOURCES`]): `<prior>_walkable_<size>`
+/// ([`freespace_labeller::policy::fast_segmenter_folder`]), the prior's walkable-ground
+/// classes as a segmenter at [`freespace_labeller::policy::FAST_SEGMENTER_SIZE`] and output
+/// stride [`freespace_labeller::policy::FAST_SEGMENTER_OUTPUT_STRIDE`], same weights, no
+/// training ([`crate::deeplab::export_walkable_segmenter`]; float only, like the realtime
+/// prior). An existing folder is rewritten only when its source's model file or manifest is
+/// newer, or it was written at another size or stride. Returns a line per folder.
+pub fn derive_fast_segmenters(models_dir: &Path) -> Result<Vec<String>, ImportError> {
+    use freespace_labeller::models::{manifest::manifest_path, Manifest, Role};
+    use freespace_labeller::policy::{
+        fast_segmenter_folder, FAST_SEGMENTER_OUTPUT_STRIDE, FAST_SEGMENTER_SIZE,
+        FAST_SEGMENTER_SOURCES,
+    };
+    let os = if FAST_SEGMENTER_OUTPUT_STRIDE == 16 {
+        crate::deeplab::OutputStride::Sixteen
+    } else {
+        crate::deeplab::OutputStride::Eight
+    };
+    let (w, h) = FAST_SEGMENTER_SIZE;
+    let mut lines = Vec::new();
+    for src in FAST_SEGMENTER_SOURCES {
+        let dir = models_dir.join(src);
+        let Ok(prior) = Manifest::load(&dir) else {
+            continue;
+        };
+        if prior.role != Role::SemanticPrior {
+            continue;
+        }
+        let name = fast_segmenter_folder(src);
+        let out = models_dir.join(&name);
+        let (file, src_file) = (out.join("model.onnx"), prior.model_file(&dir));
+        let same_config = Manifest::load(&out).is_ok_and(|m| {
+            m.role == Role::Segmenter
+                && m.description.contains(&format!(
+                    "at {w}x{h} letterbox, backbone output stride {}",
+                    os.pixels()
+                ))
+        });
+        if is_model_folder(&out)
+            && same_config
+            && as_new_as(&file, &src_file)
+            && as_new_as(&manifest_path(&out), &manifest_path(&dir))
+        {
+            lines.push(format!("  {name}: present"));
+            continue;
+        }
+        let derive = |message: String| ImportError::Derive {
+            folder: name.clone(),
+            message,
+        };
+        let (m, manifest) =
+            crate::deeplab::export_walkable_segmenter(&dir, (w, h), os, &name, "model.onnx")
+                .map_err(|e| derive(e.to_string()))?;
+        std::fs::create_dir_all(&out).map_err(|e| derive(e.to_string()))?;
+        let _ = std::fs::remove_file(manifest_path(&out));
+        let _ = std::fs::remove_file(&file);
+        m.save(&file).map_err(|source| ImportError::Onnx {
+            path: file.clone(),
+            source,
+        })?;
+        // The manifest last: a folder without one is not a model, so an interrupted run is redone.
+        manifest.save(&out)?;
+        lines.push(format!(
+            "  {name}: segmenter = {src}'s walkable-ground classes at {w}x{h}, output stride {} (the default segmenter until one is trained; same weights)",
+            os.pixels()
+        ));
+    }
+    Ok(lines)
+}
+
 /// Writes `<prior>_walkable`, a segmenter manifest over each installed semantic prior's
 /// walkable-ground classes ([`presets::walkable_segmenter`]: same ONNX file, no copy, no
 /// training), so `method=model` and `freespace predict` work on every install with a prior.

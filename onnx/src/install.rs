@@ -15,10 +15,13 @@
 //! 4. **the realtime profile's semantic prior**: `deeplabv3_ade20k_385x289`, the DeepLab prior's
 //!    graph rewritten to a smaller input ([`crate::import::derive_realtime_priors`]; the ROS 2
 //!    node's default `profile: realtime` uses it, `freespace_labeller::policy::Profile`);
-//! 5. **a segmenter from the semantic prior**: `<prior>_walkable`, the prior's walkable-ground
-//!    classes as a `segmenter` manifest over the same file
-//!    ([`crate::import::derive_walkable_segmenters`]), so `method=model` works before anyone
-//!    trains a model; a trained segmenter replaces it (`freespace_labeller::policy::find_segmenter`).
+//! 5. **segmenters from the semantic prior**, so `method=model` works before anyone trains a
+//!    model: the default one, `deeplabv3_ade20k_walkable_257x193`, the DeepLab prior's
+//!    walkable-ground classes at 257×193 and output stride 16 (its own file, 9 MB,
+//!    [`crate::import::derive_fast_segmenters`]), and `<prior>_walkable`, each prior's
+//!    walkable-ground classes at the prior's own size as a `segmenter` manifest over the same
+//!    file ([`crate::import::derive_walkable_segmenters`]); a trained segmenter replaces them
+//!    (`freespace_labeller::policy::find_segmenter`).
 //!
 //! A role already filled is never downloaded or built again. Without depth or the semantic
 //! prior the default labeller is weaker; [`InstallReport::warning`] says so with the fix.
@@ -75,6 +78,9 @@ pub enum InstallError {
     /// The realtime profile's semantic prior could not be derived.
     #[error("the realtime profile's semantic prior: {0}")]
     RealtimePrior(crate::import::ImportError),
+    /// The fast walkable-ground segmenter could not be derived.
+    #[error("the fast walkable-ground segmenter: {0}")]
+    FastSegmenter(crate::import::ImportError),
 }
 
 /// Where and how long to try the hub.
@@ -119,8 +125,8 @@ impl InstallReport {
             .rows()
             .iter()
             .map(|(role, folder)| match folder {
-                Some(f) => format!("  {role:20} {f:26} {}", describe(&self.models_dir, f)),
-                None => format!("  {role:20} {:26} -", "(none)"),
+                Some(f) => format!("  {role:20} {f:34} {}", describe(&self.models_dir, f)),
+                None => format!("  {role:20} {:34} -", "(none)"),
             })
             .collect()
     }
@@ -246,9 +252,11 @@ pub fn install(
     }
     step("realtime profile's semantic prior", lines, progress);
 
-    // 5. A segmenter from each semantic prior's walkable classes (no training), so
-    // `method=model` works before anyone trains one.
-    let mut lines = crate::import::derive_walkable_segmenters(dir)?;
+    // 5. Segmenters from the semantic priors' walkable classes (no training), so
+    // `method=model` works before anyone trains one: the fast default, then each prior's own size.
+    let mut lines =
+        crate::import::derive_fast_segmenters(dir).map_err(InstallError::FastSegmenter)?;
+    lines.extend(crate::import::derive_walkable_segmenters(dir)?);
     if lines.is_empty() {
         lines.push("  no semantic prior installed: no segmenter to derive (train one with `freespace train`)".into());
     }
@@ -506,6 +514,110 @@ mod tests {
         .unwrap_err();
         assert!(e.to_string().contains("not a directory"));
     }
+
+    /// `models install` over a models directory holding the imported DeepLab prior (the shared
+    /// model; skipped without it) derives the fast default segmenter
+    /// `deeplabv3_ade20k_walkable_257x193` beside the 513² walkable one, the policy's default
+    /// segmenter becomes it, the prior roles stay as they were, and on procedural 640×480
+    /// scenes its free/not-free decision agrees with the 513² walkable segmenter's on most
+    /// pixels (at least [`FAST_AGREEMENT`] of each scene's pixels).
+    #[test]
+    fn install_derives_the_fast_walkable_segmenter_from_the_deeplab_prior() {
+        let name = "install_derives_the_fast_walkable_segmenter_from_the_deeplab_prior";
+        let src = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../shared/models/deeplabv3_mnv2_ade20k.onnx");
+        if !src.is_file() {
+            eprintln!("SKIP {name}: ../shared/models/deeplabv3_mnv2_ade20k.onnx is absent");
+            return;
+        }
+        if !freespace_labeller::runtime::available_or_skip(name) {
+            return;
+        }
+        let tmp = tempfile::tempdir().unwrap();
+        let models = tmp.path();
+        let prior_dir = models.join("deeplabv3_ade20k");
+        std::fs::create_dir_all(&prior_dir).unwrap();
+        let mut m = OnnxModel::load(&src).unwrap();
+        crate::import::apply_edits("deeplabv3_ade20k", &mut m).unwrap();
+        m.save(&prior_dir.join("model.onnx")).unwrap();
+        presets::deeplab_prior().save(&prior_dir).unwrap();
+        let before = RoleModels::installed_with(models, false);
+        let opts = InstallOptions {
+            models_dir: models.to_path_buf(),
+            ..Default::default()
+        };
+        let r = install(&opts, &mut |_| {}).unwrap();
+        let fast = freespace_labeller::policy::fast_segmenter_folder("deeplabv3_ade20k");
+        let seg_lines = &r.steps[4].1;
+        assert!(
+            seg_lines[0].contains(&fast) && seg_lines[0].contains("257x193, output stride 16"),
+            "{seg_lines:?}"
+        );
+        assert!(
+            seg_lines.iter().any(|l| l.contains("deeplabv3_ade20k_walkable: segmenter")),
+            "{seg_lines:?}"
+        );
+        assert_eq!(r.roles.segmenter.as_deref(), Some(fast.as_str()));
+        assert_eq!(
+            RoleModels::installed_with(models, true).segmenter.as_deref(),
+            Some(fast.as_str())
+        );
+        // The labeller's roles are untouched by the new segmenter.
+        let after = RoleModels::installed_with(models, false);
+        assert_eq!(
+            (&after.depth, &after.semantic_prior, &after.appearance_features),
+            (&before.depth, &before.semantic_prior, &before.appearance_features)
+        );
+        assert_eq!(after.semantic_prior.as_deref(), Some("deeplabv3_ade20k"));
+        // A second run derives nothing again.
+        let again = install(&opts, &mut |_| {}).unwrap();
+        assert_eq!(again.steps[4].1[0], format!("  {fast}: present"));
+        // It loads, and decides as the 513² walkable segmenter on most pixels.
+        use freespace_labeller::models::SegmenterModel;
+        let sc = freespace_labeller::runtime::SessionConfig::with_threads(2);
+        let mut f = SegmenterModel::open(&models.join(&fast), &sc).unwrap();
+        let mut w = SegmenterModel::open(&models.join("deeplabv3_ade20k_walkable"), &sc).unwrap();
+        assert_eq!(f.describe(), format!("{fast} (257x193, float)"));
+        assert_eq!(w.describe(), "deeplabv3_ade20k_walkable (513x513, float)");
+        use freespace_core::scene::{render, SceneKind, SceneParams};
+        let mut agreements = Vec::new();
+        for kind in [SceneKind::Corridor, SceneKind::Room] {
+            for seed in 0..3u64 {
+                let scene = render(&SceneParams {
+                    seed,
+                    kind,
+                    ..Default::default()
+                });
+                let (a, b) = (
+                    f.predict(&scene.rgb).unwrap(),
+                    w.predict(&scene.rgb).unwrap(),
+                );
+                assert_eq!((a.width, a.height), (b.width, b.height));
+                let n = a.probability.len();
+                let same = a
+                    .probability
+                    .iter()
+                    .zip(&b.probability)
+                    .filter(|(p, q)| (**p > 0.5) == (**q > 0.5))
+                    .count();
+                let agree = same as f64 / n as f64;
+                eprintln!("{kind:?} seed {seed}: fast vs 513² walkable decision agrees on {:.2} % of pixels", agree * 100.0);
+                assert!(agree >= FAST_AGREEMENT, "{kind:?} seed {seed}: {agree}");
+                agreements.push(agree);
+            }
+        }
+        let mean = agreements.iter().sum::<f64>() / agreements.len() as f64;
+        assert!(mean >= FAST_MEAN_AGREEMENT, "mean agreement {mean}");
+    }
+
+    /// Least share of a procedural scene's pixels on which the fast walkable segmenter (257×193,
+    /// stride 16) and the 513² one decide alike (measured 2026-12-22: 0.797 on corridor seed 2,
+    /// 0.94–0.99 on the other five scenes; a segmenter deciding the other way, or at random,
+    /// agrees on under half).
+    const FAST_AGREEMENT: f64 = 0.75;
+
+    /// Least mean share over the six scenes (measured: 0.936).
+    const FAST_MEAN_AGREEMENT: f64 = 0.90;
 
     /// `models install` on an empty models directory with a reachable hub fetches the default
     /// depth and semantic-prior models, the lenient labeller then uses them, and a second run

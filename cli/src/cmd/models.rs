@@ -175,12 +175,13 @@ pub fn run(command: ModelsCommand) -> Result<()> {
     }
 }
 
-/// Keeps the realtime profile's smaller prior and a walkable-ground segmenter beside every
-/// semantic prior (as `install` does).
+/// Keeps the realtime profile's smaller prior, the fast default segmenter and a walkable-ground
+/// segmenter beside every semantic prior (as `install` does).
 fn derive_segmenters(models_dir: &Path) -> Result<()> {
     let realtime = freespace_onnx::import::derive_realtime_priors(models_dir)?;
+    let fast = freespace_onnx::import::derive_fast_segmenters(models_dir)?;
     let walkable = freespace_onnx::import::derive_walkable_segmenters(models_dir)?;
-    for line in realtime.into_iter().chain(walkable) {
+    for line in realtime.into_iter().chain(fast).chain(walkable) {
         if !line.ends_with(": present") {
             println!("{line}");
         }

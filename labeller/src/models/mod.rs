@@ -968,7 +968,7 @@ impl SegmenterModel {
         self.int8
     }
     /// One line naming the segmenter for logs and diagnostics: `name (WxH, float|int8)`, e.g.
-    /// `deeplabv3_ade20k_walkable_257 (257x257, float)`; a `multiple_of` input reads
+    /// `deeplabv3_ade20k_walkable_257x193 (257x193, float)`; a `multiple_of` input reads
     /// `long side L, multiple of M`.
     pub fn describe(&self) -> String {
         let size = match self.handle.manifest.input.size {
