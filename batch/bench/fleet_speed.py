@@ -20,6 +20,13 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (all its threads), from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("photos")
@@ -46,8 +53,9 @@ def main() -> None:
         common = ["--jobs", a.jobs] + (["--models", a.models] if a.models else [])
         run_no = [0]
 
-        def run(source: str, remote_out: bool, shards: int) -> float:
+        def run(source: str, remote_out: bool, shards: int) -> tuple[float, float]:
             run_no[0] += 1
+            server_cpu = cpu_s(server.pid)
             out = f"s3://{info['bucket']}/out-{run_no[0]}" if remote_out else os.path.join(tmp, f"out-{run_no[0]}")
             t = time.monotonic()
             procs = [
@@ -58,7 +66,7 @@ def main() -> None:
                 _, err = p.communicate()
                 if p.returncode != 0:
                     sys.exit(f"label failed ({p.returncode}): {err.decode()[-2000:]}")
-            return len(names) / (time.monotonic() - t)
+            return len(names) / (time.monotonic() - t), cpu_s(server.pid) - server_cpu
 
         print(f"load average before: {os.getloadavg()}", flush=True)
         rows = []
@@ -68,13 +76,14 @@ def main() -> None:
             ("local files → local folder, 2 concurrent shards", a.photos, False, 2),
             ("s3:// → s3:// (loopback moto), 2 concurrent shards", f"s3://{info['bucket']}/photos", True, 2),
         ]:
-            fps = [run(source, remote, shards) for _ in range(a.repeat)]
-            rows.append((label, fps))
-            print(f"{label}: " + ", ".join(f"{f:.2f}" for f in fps) + " frames/s", flush=True)
+            runs = [run(source, remote, shards) for _ in range(a.repeat)]
+            fps = [r[0] for r in runs]
+            rows.append((label, fps, [r[1] for r in runs]))
+            print(f"{label}: " + ", ".join(f"{f:.2f}" for f in fps) + " frames/s; S3 server CPU " + ", ".join(f"{r[1]:.1f}" for r in runs) + " s", flush=True)
         print(f"load average after: {os.getloadavg()}")
-        print(f"\n| {len(names)} photos, --jobs {a.jobs} per process | frames/s (each run) |\n|---|---|")
-        for label, fps in rows:
-            print(f"| {label} | {' / '.join(f'{f:.2f}' for f in fps)} |")
+        print(f"\n| {len(names)} photos, --jobs {a.jobs} per process | frames/s (each run) | S3 server CPU s (each run) |\n|---|---|---|")
+        for label, fps, cpu in rows:
+            print(f"| {label} | {' / '.join(f'{f:.2f}' for f in fps)} | {' / '.join(f'{c:.1f}' for c in cpu)} |")
     finally:
         server.stdin.close()
         server.kill()

@@ -318,6 +318,21 @@ struct Publish {
 /// Publishes a chunk's outputs create-only (`force`: replacing); per photo its log entry and the
 /// storage error that stopped it, if any. A mask another try wrote first is kept (`skipped`).
 fn publish(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<String>)> {
+    // Four photos at a time (object-store puts are round trips; local ones are hard links).
+    let per = batch.len().div_ceil(4).max(1);
+    let mut parts: Vec<Vec<Publish>> = Vec::new();
+    let mut it = batch.into_iter().peekable();
+    while it.peek().is_some() {
+        parts.push(it.by_ref().take(per).collect());
+    }
+    std::thread::scope(|s| {
+        let hs: Vec<_> = parts.into_iter().map(|p| s.spawn(move || publish_part(p, force))).collect();
+        // A panic goes on to the caller (finish_publish: a Transient error, the shard reruns).
+        hs.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
+    })
+}
+
+fn publish_part(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<String>)> {
     let mut done = Vec::with_capacity(batch.len());
     for Publish { source, mut entry, png, files } in batch {
         let mut failure = None;
@@ -430,10 +445,19 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     let mut header = json!({ "config": resolved.config, "models_dir": job.models_dir, "notes": resolved.notes });
     let mut transient = Vec::new();
     let mut notes_shown = false;
-    let chunks: Vec<&[Item]> = todo.chunks(fleet.chunk).collect();
+    // The first chunk is small (at most 4 photos) so that labelling starts after a few
+    // downloads, not a whole chunk's; later chunks download while the previous one is labelled.
+    let first = fleet.chunk.min(4).min(todo.len());
+    let chunks: Vec<&[Item]> = std::iter::once(&todo[..first]).filter(|c| !c.is_empty()).chain(todo[first..].chunks(fleet.chunk)).collect();
     let mut next = chunks.first().map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join("in-0")));
-    let mut done_before = 0usize;
+    // The models load while the first chunk downloads.
     let mut workers: Option<Workers> = None;
+    if !todo.is_empty() {
+        let w = Workers::load(&job.models_dir, resolved.clone(), job.jobs.clamp(1, todo.len()))
+            .map_err(|e| Usage(format!("loading the models: {e} (run scripts/setup.sh, or pass --models DIR)")))?;
+        workers = Some(w);
+    }
+    let mut done_before = 0usize;
     let mut publishing: Option<std::thread::JoinHandle<Vec<(String, Value, Option<String>)>>> = None;
     let write_log = |entries: &BTreeMap<String, Value>, header: &Value, finished: bool| -> Result<()> {
         let images: Vec<Value> = entries.values().cloned().collect();
@@ -481,12 +505,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
             force: true,
             jobs: job.jobs,
         };
-        // The models are loaded once, for the first chunk, and reused by every later one.
-        if workers.is_none() {
-            let w = Workers::load(&job.models_dir, resolved.clone(), job.jobs.clamp(1, todo.len().max(1)))
-                .map_err(|e| Usage(format!("loading the models: {e} (run scripts/setup.sh, or pass --models DIR)")))?;
-            workers = Some(w);
-        }
+        // The models were loaded once, before the first chunk; every chunk reuses them.
         let Some(w) = workers.as_mut() else { break };
         let log = w.label(&opts, &|done, _| bar.set_position((done_before + done) as u64));
         done_before += chunk.len();
