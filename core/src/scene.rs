@@ -1466,17 +1466,84 @@ fn shade(world: &World, p: V3, d: V3, t: f32, surf: Surf, focal: f32) -> Rgb {
     out
 }
 
-/// Renders one scene. Never panics: see [`SceneParams`] for how inputs are clamped.
-pub fn render(params: &SceneParams) -> Scene {
+/// The parameters as [`render`] uses them.
+fn clamped(params: &SceneParams) -> Clamped {
     let def = SceneParams::default();
-    let c = Clamped {
+    Clamped {
         w: params.width.clamp(1, MAX_SIDE),
         h: params.height.clamp(1, MAX_SIDE),
         cam_h: param(params.camera_height_m, def.camera_height_m, 0.05, 2.9),
         pitch: param(params.pitch_down_deg, def.pitch_down_deg, -45.0, 89.0).to_radians(),
         hfov_deg: param(params.hfov_deg, def.hfov_deg, 10.0, 160.0),
         max_obs: params.max_obstacles.min(MAX_OBSTACLES),
-    };
+    }
+}
+
+/// What lies at a point of the floor plane, by the scene's geometry (not by its images).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GroundKind {
+    /// Open floor inside the walls (also under a table top, between its legs: the floor the
+    /// free-space mask shows there).
+    Floor,
+    /// The footprint of something standing on the floor (a box, cupboard, bin, table leg).
+    Obstacle,
+    /// Outside the walls (or in them).
+    Outside,
+}
+
+/// The truth at one floor point: what lies there and whether the camera sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GroundPoint {
+    /// What lies there.
+    pub kind: GroundKind,
+    /// Whether the segment from the camera centre to the point is unobstructed (a line of
+    /// sight, whatever the field of view).
+    pub visible: bool,
+}
+
+/// The truth at floor points `[x, y]` of the camera's ground frame, for the scene that `params`
+/// render (the same layout: it is rebuilt from the seed, without rendering): origin at the
+/// camera's foot, `x` forward (the optical axis projected onto the floor), `y` to the left,
+/// metres — the frame of `grid::GroundFrame::from_plane` on [`Scene::floor_plane_camera`].
+/// Non-finite points are `Outside` and not visible.
+pub fn ground_truth(params: &SceneParams, points: &[[f32; 2]]) -> Vec<GroundPoint> {
+    let c = clamped(params);
+    let k = Intrinsics::from_hfov(c.w, c.h, c.hfov_deg);
+    let world = build_world(params, &c, &k, &mut Rng::new(params.seed));
+    let pose = world.pose;
+    points
+        .iter()
+        .map(|&[f, l]| {
+            if !(f.is_finite() && l.is_finite()) {
+                return GroundPoint {
+                    kind: GroundKind::Outside,
+                    visible: false,
+                };
+            }
+            let (x, z) = pose.ground(f, -l);
+            let on_floor = |p: &Part| p.y0 <= 0.0 && p.r.sdist(x, z) < 0.0;
+            let kind = if !world.shell.contains(x, z, 0.0) {
+                GroundKind::Outside
+            } else if world
+                .obstacles
+                .iter()
+                .any(|o| o.parts.iter().any(|(p, _)| on_floor(p)))
+            {
+                GroundKind::Obstacle
+            } else {
+                GroundKind::Floor
+            };
+            // The ray from the camera reaches the floor at t = 1 (the point itself).
+            let d = V3::new(x, 0.0, z) - pose.o;
+            let visible = d.len() > 1e-6 && trace(&world, pose.o, d).0 >= 1.0 - 1e-4;
+            GroundPoint { kind, visible }
+        })
+        .collect()
+}
+
+/// Renders one scene. Never panics: see [`SceneParams`] for how inputs are clamped.
+pub fn render(params: &SceneParams) -> Scene {
+    let c = clamped(params);
     let (w, h) = (c.w, c.h);
     let k = Intrinsics::from_hfov(w, h, c.hfov_deg);
     let mut rng = Rng::new(params.seed);
@@ -1664,6 +1731,60 @@ mod tests {
             assert_eq!(bits(&a.depth_exact), bits(&b.depth_exact));
             assert_eq!(a.free, b.free);
         }
+    }
+
+    #[test]
+    fn ground_truth_agrees_with_the_rendered_rays() {
+        for kind in [SceneKind::Corridor, SceneKind::Room] {
+            for seed in 0..3 {
+                let p = SceneParams {
+                    sensor_noise: false,
+                    ..small(seed, kind)
+                };
+                let s = render(&p);
+                let (sp, cp) = s.pitch_down_deg.to_radians().sin_cos();
+                let k = s.intrinsics;
+                // Each pixel's ray on the floor plane (where it meets it ahead), in the
+                // camera's ground frame: x = z cos − y sin, y = −x (camera coordinates).
+                let (mut points, mut free, mut seen_floor) = (Vec::new(), Vec::new(), 0);
+                for v in 0..s.free.height() {
+                    for u in 0..s.free.width() {
+                        let r = k.back_project(u as f32, v as f32, 1.0);
+                        let down = r[1] * cp + r[2] * sp;
+                        if down <= 1e-3 {
+                            continue;
+                        }
+                        let t = s.camera_height_m / down;
+                        let q = [r[0] * t, r[1] * t, r[2] * t];
+                        points.push([q[2] * cp - q[1] * sp, -q[0]]);
+                        free.push(s.free.get(u, v));
+                    }
+                }
+                let truth = ground_truth(&p, &points);
+                for ((t, &f), q) in truth.iter().zip(&free).zip(&points) {
+                    // A free pixel sees visible floor; any other pixel's floor point is hidden.
+                    if f {
+                        assert_eq!(
+                            *t,
+                            GroundPoint {
+                                kind: GroundKind::Floor,
+                                visible: true
+                            },
+                            "{kind:?} seed {seed} at {q:?}"
+                        );
+                        seen_floor += 1;
+                    } else {
+                        assert!(!t.visible, "{kind:?} seed {seed} at {q:?}: {t:?}");
+                    }
+                }
+                assert!(seen_floor > 1000, "{kind:?} seed {seed}: {seen_floor}");
+                assert!(truth.iter().any(|t| t.kind == GroundKind::Outside));
+            }
+        }
+        let t = ground_truth(&small(0, SceneKind::Corridor), &[[f32::NAN, 0.0], [0.0, 0.0]]);
+        assert_eq!(t[0].kind, GroundKind::Outside);
+        assert!(!t[0].visible);
+        assert_eq!(t[1].kind, GroundKind::Floor, "the camera's foot is on the floor");
     }
 
     #[test]
