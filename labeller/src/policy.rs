@@ -109,10 +109,10 @@ pub fn first_installed(models_dir: &Path, role: Role, candidates: &[&str]) -> Op
 /// Input size `(width, height)` of the fast walkable-ground segmenter `models install` derives
 /// from the DeepLab prior ([`fast_segmenter_folder`]): 257×193, letterboxed. A 640×480 frame
 /// fills it exactly (in the trained student's 257² it is the same 257×193 pixels plus padding),
-/// so it costs 36–40 ms of one core per frame against 48 ms at 257², 56–60 ms at 321×241 and
-/// 80–88 ms at 385×289, and it scores 0.803 on hospital `train` against 0.799 at 257² (0.791
-/// for the 513² walkable segmenter at 342 ms): chosen on speed and `train` as the fastest size
-/// that also beats 257² there (docs/results.md, "The fast default segmenter").
+/// so it costs 36–40 ms of one core per frame against 48–52 ms at 257², 56–62 ms at 321×241 and
+/// 80–92 ms at 385×289, and it scores 0.803 on hospital `train` against 0.799 at 257² (0.791
+/// for the 513² walkable segmenter at 342–383 ms): chosen on speed and `train` as the fastest
+/// size that also beats 257² there (docs/results.md, "The fast default segmenter").
 pub const FAST_SEGMENTER_SIZE: (usize, usize) = (257, 193);
 
 /// Backbone output stride of the fast walkable-ground segmenter: 16, as the trained student's
