@@ -206,7 +206,11 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
             }
         }
         manifest.file = "model.onnx".into();
-        manifest.save(&dir)?;
+        // Rewritten only when it changed: the folders derived from this one (the realtime prior,
+        // the fast default segmenter, `<prior>_walkable`) are redone when it is newer than theirs.
+        if freespace_labeller::models::Manifest::load(&dir).ok().as_ref() != Some(&manifest) {
+            manifest.save(&dir)?;
+        }
         lines.push(format!(
             "  {folder}: {} ({})",
             dst.display(),
