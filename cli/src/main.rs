@@ -25,7 +25,7 @@ enum Command {
     Label(label::LabelArgs),
     /// Score predicted masks against ground truth: CSV, summary, HTML report.
     Eval(eval::EvalArgs),
-    /// Combine the per-shard run logs of label or eval (`label-log.<I>-of-<N>.json`)
+    /// Combine the per-shard run logs of label, predict or eval (`label-log.<I>-of-<N>.json`)
     /// into one report: counts, failures, per-stage timings, eval's mean and pooled IoU.
     Merge(merge::MergeArgs),
     /// Pick traversable training frames out of robot logs (ROS 1 .bag, ROS 2 .mcap) with the

@@ -297,3 +297,26 @@ fn sharded_eval_merges_to_the_mean_and_pooled_iou_of_one_run() {
     let log: Value = serde_json::from_slice(&std::fs::read(one.join("eval-log.json")).unwrap()).unwrap();
     assert_eq!(single["eval"]["mean_iou"], log["summary"]["mean_iou"], "{log}");
 }
+
+#[test]
+fn sharded_predict_writes_the_masks_of_one_run_and_merges() {
+    let t = tempfile::tempdir().unwrap();
+    let seg = t.path().join("segmenter");
+    freespace_onnx::fixtures::write_segmenter_folder(&seg).unwrap();
+    let names = photos(&t.path().join("photos"), 7);
+    let none: Vec<(&str, String)> = Vec::new();
+    let (one, parts) = (t.path().join("one"), t.path().join("parts"));
+    let photos_s = t.path().join("photos");
+    let o = freespace(&["predict", photos_s.to_str().unwrap(), "--segmenter", seg.to_str().unwrap(), "--out", one.to_str().unwrap()], &none);
+    assert!(o.status.success(), "{}", text(&o));
+    for s in ["0/3", "1/3", "2/3"] {
+        let o = freespace(&["predict", photos_s.to_str().unwrap(), "--segmenter", seg.to_str().unwrap(), "--out", parts.to_str().unwrap(), "--shard", s], &none);
+        assert!(o.status.success(), "{s}: {}", text(&o));
+    }
+    assert_eq!(local_masks(&parts), local_masks(&one));
+    assert_eq!(local_masks(&one).len(), names.len());
+    let m = merged(&[parts.to_str().unwrap()], &none);
+    assert_eq!((m["complete"].clone(), m["counts"].clone(), m["duplicates"].clone()), (Value::Bool(true), serde_json::json!({ "predicted": names.len() }), serde_json::json!([])), "{m}");
+    let o = freespace(&["predict", photos_s.to_str().unwrap(), "--segmenter", seg.to_str().unwrap(), "--out", parts.to_str().unwrap(), "--shard", "3/3"], &none);
+    assert!(o.status.code() == Some(2) && error_line(&o).contains("3/3"), "{}", text(&o));
+}

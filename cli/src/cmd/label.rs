@@ -310,14 +310,16 @@ fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf)
 /// One labelled photo's outputs to publish: (location, is the mask, staged file), in order.
 struct Publish {
     source: String,
+    /// Replace existing outputs (--force, or a mask whose companion output was missing).
+    overwrite: bool,
     entry: Value,
     png: String,
     files: Vec<(Location, bool, PathBuf)>,
 }
 
-/// Publishes a chunk's outputs create-only (`force`: replacing); per photo its log entry and the
+/// Publishes a chunk's outputs create-only (or replacing, per photo); per photo its log entry and the
 /// storage error that stopped it, if any. A mask another try wrote first is kept (`skipped`).
-fn publish(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<String>)> {
+fn publish(batch: Vec<Publish>) -> Vec<(String, Value, Option<String>)> {
     // Four photos at a time (object-store puts are round trips; local ones are hard links).
     let per = batch.len().div_ceil(4).max(1);
     let mut parts: Vec<Vec<Publish>> = Vec::new();
@@ -326,22 +328,22 @@ fn publish(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<Strin
         parts.push(it.by_ref().take(per).collect());
     }
     std::thread::scope(|s| {
-        let hs: Vec<_> = parts.into_iter().map(|p| s.spawn(move || publish_part(p, force))).collect();
+        let hs: Vec<_> = parts.into_iter().map(|p| s.spawn(move || publish_part(p))).collect();
         // A panic goes on to the caller (finish_publish: a Transient error, the shard reruns).
         hs.into_iter().flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e))).collect()
     })
 }
 
-fn publish_part(batch: Vec<Publish>, force: bool) -> Vec<(String, Value, Option<String>)> {
+fn publish_part(batch: Vec<Publish>) -> Vec<(String, Value, Option<String>)> {
     let mut done = Vec::with_capacity(batch.len());
-    for Publish { source, mut entry, png, files } in batch {
+    for Publish { source, overwrite, mut entry, png, files } in batch {
         let mut failure = None;
         for (loc, is_mask, file) in files {
             if failure.is_some() {
                 let _ = std::fs::remove_file(&file);
                 continue;
             }
-            let r = loc.put_file(&png, &file, force);
+            let r = loc.put_file(&png, &file, overwrite);
             let _ = std::fs::remove_file(&file);
             match r {
                 Ok(Written::Created) => {}
@@ -419,6 +421,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
         .collect();
     let mut entries: BTreeMap<String, Value> = BTreeMap::new();
     let mut todo = Vec::new();
+    let mut redo: BTreeSet<String> = BTreeSet::new();
     for it in &mine {
         let png = format!("{}.png", fleet::stem(&it.name));
         let done = existing.contains(&png) && prob_existing.as_ref().is_none_or(|p| p.contains(&png));
@@ -426,6 +429,11 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
             let e = previous.get(&it.source).cloned().unwrap_or_else(|| json!({ "image": it.source, "status": "skipped", "error": null }));
             entries.insert(it.source.clone(), e);
         } else {
+            // The mask exists but a companion output (its probability) does not: the photo is
+            // labelled again and its outputs replaced, as with --force.
+            if existing.contains(&png) {
+                redo.insert(it.source.clone());
+            }
             todo.push(it.clone());
         }
     }
@@ -537,7 +545,8 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
                 }
                 files.push((out.clone(), true, stage_out.join(&png)));
             }
-            batch.push(Publish { source: it.source.clone(), entry: e, png, files });
+            let overwrite = job.force || redo.contains(&it.source);
+            batch.push(Publish { source: it.source.clone(), overwrite, entry: e, png, files });
         }
         // This chunk's outputs are published while the next chunk is labelled; its entries go
         // into the log once they are (so the log never claims an output that is not there).
@@ -545,8 +554,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
             finish_publish(prev, &mut entries, &mut transient)?;
             write_log(&entries, &header, false)?;
         }
-        let force = job.force;
-        publishing = Some(std::thread::spawn(move || publish(batch, force)));
+        publishing = Some(std::thread::spawn(move || publish(batch)));
     }
     if let Some(prev) = publishing.take() {
         finish_publish(prev, &mut entries, &mut transient)?;

@@ -1,4 +1,4 @@
-//! `freespace merge`: combines the per-shard run logs of `label` and `eval`
+//! `freespace merge`: combines the per-shard run logs of `label`, `predict` and `eval`
 //! (`label-log.<I>-of-<N>.json`, …) into one report with [`freespace_batch::runlog::merge`]:
 //! counts, failures, per-stage timings and, for `eval`, the mean and pooled IoU of one run over
 //! everything. Exit 0 when every shard is there and nothing failed, 1 otherwise, 2 on an error.

@@ -6,7 +6,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::Args;
 use freespace_labeller::eval::write_file;
-use freespace_labeller::predict::{predict_batch, resolve_segmenter, PredictOptions};
+use freespace_batch::ShardSpec;
+use freespace_labeller::predict::{plan_inputs, predict_batch, resolve_segmenter, PredictOptions};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ModelsDir;
@@ -49,14 +50,51 @@ pub struct PredictArgs {
     /// Redo photos and frames whose outputs already exist (default: skip them).
     #[arg(long)]
     force: bool,
+    /// Do shard I of N (0-based, e.g. 2/4): the photos and logs whose file name hashes to I
+    /// (a log is one unit, freespace_batch::shard::shard_of); the run log is then
+    /// `predict-log.<I>-of-<N>.json`. Default: $FREESPACE_SHARD, else the Slurm array task or
+    /// Kubernetes Indexed Job (as for `label`), else everything. Local paths only.
+    #[arg(long, value_name = "I/N", env = "FREESPACE_SHARD")]
+    shard: Option<String>,
+}
+
+/// This shard's inputs: every photo and log file of `inputs` (folders expanded as
+/// [`plan_inputs`] does) whose file name hashes to the shard; all of them for one shard of one.
+fn shard_inputs(inputs: Vec<PathBuf>, topic: Option<&str>, shard: ShardSpec) -> Result<Vec<PathBuf>, String> {
+    if shard.count == 1 {
+        return Ok(inputs);
+    }
+    let plan = plan_inputs(&inputs, topic).map_err(|e| e.to_string())?;
+    let name = |p: &PathBuf| p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    Ok(plan.photos.into_iter().chain(plan.logs.into_iter().map(|l| l.path)).filter(|p| shard.owns(&name(p))).collect())
 }
 
 /// Runs `freespace predict`; returns whether every photo and log succeeded. A problem with the
 /// inputs (segmenter, logs, topics) is one line on stderr and exit code 2.
 pub fn run(a: PredictArgs) -> Result<bool> {
     let models_dir = a.models.dir();
+    let shard = a
+        .shard
+        .as_deref()
+        .map(str::parse::<ShardSpec>)
+        .transpose()
+        .and_then(|f| freespace_batch::shard::resolve_env(f));
+    let shard = match shard {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
+    let inputs = match shard_inputs(a.images, a.image_topic.as_deref(), shard) {
+        Ok(i) => i,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
     let opts = PredictOptions {
-        inputs: a.images,
+        inputs,
         image_topic: a.image_topic,
         out: a.out,
         probabilities: a.probabilities,
@@ -84,8 +122,11 @@ pub fn run(a: PredictArgs) -> Result<bool> {
             std::process::exit(2);
         }
     };
-    let path = opts.out.join("predict-log.json");
-    write_file(&path, serde_json::to_string_pretty(&log)?.as_bytes())?;
+    let path = opts.out.join(shard.file_name("predict-log", "json"));
+    let mut v = serde_json::to_value(&log)?;
+    v["command"] = serde_json::json!("predict");
+    v["shard"] = serde_json::json!(shard);
+    write_file(&path, serde_json::to_string_pretty(&v)?.as_bytes())?;
     for i in log.images.iter().filter(|i| i.status == "failed") {
         eprintln!(
             "failed: {}: {}",
