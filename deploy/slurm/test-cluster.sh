@@ -58,13 +58,26 @@ chmod 700 "$cl"
 pids=()
 cleanup() {
     local rc=$?
+    trap - INT TERM
+    # Jobs first: a task's slurmstepd is detached from slurmd and would outlive it.
+    if ((${#pids[@]} == 3)) && kill -0 "${pids[1]}" 2>/dev/null; then
+        scancel --quiet --user="$(id -un)" 2>/dev/null || true
+        for _ in $(seq 100); do [[ -z "$(squeue -h -o %i 2>/dev/null)" ]] && break; sleep 0.2; done
+    fi
+    # Whatever still runs for this cluster's jobs (its steps carry SLURM_CONF and SLURM_JOB_ID).
+    local d env
+    for d in /proc/[0-9]*; do
+        env="$(tr '\0' '\n' <"$d/environ" 2>/dev/null)" || continue
+        if grep -qxF "SLURM_CONF=$cl/slurm.conf" <<<"$env" && grep -q '^SLURM_JOB_ID=' <<<"$env"; then
+            kill -9 "${d#/proc/}" 2>/dev/null || true
+        fi
+    done
     for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done
     for p in "${pids[@]}"; do
         for _ in $(seq 50); do kill -0 "$p" 2>/dev/null || break; sleep 0.1; done
         kill -9 "$p" 2>/dev/null || true
         wait "$p" 2>/dev/null || true
     done
-    # Job steps the daemons left (a cancelled task's slurmstepd) are children of slurmd: gone with it.
     if [[ "${FREESPACE_KEEP_CLUSTER:-0}" != 1 ]]; then rm -rf "$cl"; fi
     exit "$rc"
 }
