@@ -244,6 +244,9 @@ fn masks_over_cyclonedds_equal_freespace_label() {
     assert!(st["level"] == 0 || st["level"] == 1, "{st}");
     assert!(counter(st, "processed") >= 3 && counter(st, "published") >= 3 && counter(st, "received") >= 3, "{st}");
     assert_eq!(counter(st, "warnings"), 0, "{st}");
+    // What labels the frames and where the camera stands, named in /diagnostics.
+    assert!(st["values"]["engine"].as_str().unwrap_or("").starts_with("method auto, profile realtime"), "{st}");
+    assert!(st["values"]["mount"].as_str().unwrap_or("").starts_with("parameters: 0.600 m, pitch 10.0 deg"), "{st}");
     for line in [
         format!("freespace_ros2_masks_published_total {}", stats.published),
         format!("freespace_ros2_grids_published_total {}", stats.grids_published),
