@@ -212,6 +212,34 @@ fn label_through_s3_equals_a_local_run_shards_do_each_photo_once_and_a_killed_sh
     let e = error_line(&o);
     assert!(o.status.code() == Some(2) && e.contains("refused the credentials") && e.contains("AWS_SECRET_ACCESS_KEY"), "{}", text(&o));
     assert!(out.list(&[]).unwrap().iter().all(|e| !e.name.starts_with(".freespace-probe")));
+
+    // The store goes away mid-run: the shard stops within its retries with exit 3 (rerun it).
+    let out3 = st.location(&s3.url("masks-lost")).unwrap();
+    let mut child = command(&["label", &s3.url("photos"), "--out", &s3.url("masks-lost"), "--models", &models, "--chunk", "1"], &env)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while out3.list(&["png"]).map(|v| v.is_empty()).unwrap_or(true) && t0.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(s3);
+    let t1 = Instant::now();
+    let o = loop {
+        if child.try_wait().unwrap().is_some() {
+            break child.wait_with_output().unwrap();
+        }
+        assert!(t1.elapsed() < Duration::from_secs(120), "label still running 120 s after the store went away");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    if o.status.code() == Some(0) {
+        eprintln!("NOTE {name}: the run finished before the store went away");
+    } else {
+        let e = error_line(&o);
+        assert!(o.status.code() == Some(3) && e.contains("rerun"), "{}", text(&o));
+        eprintln!("{name}: store gone: exit 3 after {:.1} s: {e}", t1.elapsed().as_secs_f64());
+    }
 }
 
 #[test]

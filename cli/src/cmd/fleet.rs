@@ -133,7 +133,7 @@ pub fn finish(r: Result<bool>) -> ! {
 /// Writes a run log (JSON, pretty) as `out/<name>`, replacing an earlier one.
 pub fn write_log(out: &Location, name: &str, log: &Value) -> Result<()> {
     let bytes = serde_json::to_vec_pretty(log)?;
-    out.put(name, bytes, true).map_err(|e| Transient(format!("writing the run log {}: {e}", out.join_display(name))))?;
+    out.put(name, bytes, true).map_err(|e| Transient(format!("writing the run log {}: {e}; rerun the shard to resume", out.join_display(name))))?;
     Ok(())
 }
 

@@ -270,7 +270,10 @@ fn list_inputs(inputs: &[Location]) -> Result<Vec<Item>> {
 
 /// Local paths of a chunk's photos: local inputs as they are, object-store ones downloaded into
 /// `dir` (up to 8 at once, on the I/O runtime: the caller labels the previous chunk meanwhile).
-fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf) -> tokio::task::JoinHandle<Vec<Result<PathBuf, String>>> {
+/// Per photo: its local path, or the error and whether it is transient (network, storage).
+type Fetched = Vec<Result<PathBuf, (String, bool)>>;
+
+fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf) -> tokio::task::JoinHandle<Fetched> {
     let plan: Vec<(Option<PathBuf>, Option<(freespace_batch::store::Remote, String, PathBuf)>)> = chunk
         .iter()
         .map(|it| match &inputs[it.input] {
@@ -286,20 +289,20 @@ fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf)
             match (local, rem) {
                 (Some(p), _) => out.push(Ok(p)),
                 (None, Some((r, name, d))) => {
-                    out.push(Err(String::new()));
+                    out.push(Err((String::new(), false)));
                     remote.push((i, r, name, d));
                 }
-                (None, None) => out.push(Err("no source".into())),
+                (None, None) => out.push(Err(("no source".into(), false))),
             }
         }
         let fetches = remote.into_iter().map(|(i, r, name, d)| async move {
             if let Err(e) = tokio::fs::create_dir_all(&d).await {
-                return (i, Err(format!("{}: {e}", d.display())));
+                return (i, Err((format!("{}: {e}", d.display()), true)));
             }
-            (i, r.download_many(vec![name], d).await.pop().unwrap_or_else(|| Err(freespace_batch::StoreError::Config("nothing fetched".into()))).map_err(|e| e.to_string()))
+            (i, r.download_many(vec![name], d).await.pop().unwrap_or_else(|| Err(freespace_batch::StoreError::Config("nothing fetched".into()))).map_err(|e| (e.to_string(), e.is_transient())))
         });
         use futures::StreamExt as _;
-        let done: Vec<(usize, Result<PathBuf, String>)> = futures::stream::iter(fetches).buffer_unordered(8).collect().await;
+        let done: Vec<(usize, Result<PathBuf, (String, bool)>)> = futures::stream::iter(fetches).buffer_unordered(8).collect().await;
         for (i, r) in done {
             out[i] = r;
         }
@@ -482,7 +485,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     };
     for (ci, chunk) in chunks.iter().enumerate() {
         let Some(handle) = next.take() else { break };
-        let fetched = fleet.stores.block_on(handle).unwrap_or_default();
+        let fetched = fleet.stores.block_on(handle).map_err(|e| Transient(format!("downloading the photos: {e}; rerun the shard to resume")))?;
         next = chunks.get(ci + 1).map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join(format!("in-{}", ci + 1))));
         // Sensor depth of the chunk (object store: fetched now; a missing one is that photo's error).
         if let (Some(Location::Remote(_)), Some(d)) = (&depth, &depth_local) {
@@ -499,7 +502,11 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
                     paths.push(p);
                     ran.push(it.clone());
                 }
-                Err(e) => {
+                Err((e, is_transient)) => {
+                    // A storage failure (not a bad photo) makes the run exit 3: a rerun resumes.
+                    if is_transient {
+                        transient.push(e.clone());
+                    }
                     entries.insert(it.source.clone(), json!({ "image": it.source, "status": "failed", "error": format!("reading the photo: {e}") }));
                 }
             }
