@@ -39,6 +39,7 @@ skip() {
     exit 77
 }
 
+command -v python3 >/dev/null || skip "python3 is needed (free ports, the run logs' JSON)"
 tools=(munged mungekey munge slurmctld slurmd sbatch sinfo squeue scancel scontrol)
 have_all() { for t in "${tools[@]}"; do command -v "$t" >/dev/null || return 1; done; }
 if ! have_all; then
@@ -67,7 +68,7 @@ cleanup() {
     # Whatever still runs for this cluster's jobs (its steps carry SLURM_CONF and SLURM_JOB_ID).
     local d env
     for d in /proc/[0-9]*; do
-        env="$(tr '\0' '\n' <"$d/environ" 2>/dev/null)" || continue
+        { env="$(tr '\0' '\n' <"$d/environ")"; } 2>/dev/null || continue
         if grep -qxF "SLURM_CONF=$cl/slurm.conf" <<<"$env" && grep -q '^SLURM_JOB_ID=' <<<"$env"; then
             kill -9 "${d#/proc/}" 2>/dev/null || true
         fi
@@ -178,7 +179,11 @@ while true; do
     rc=0
     node_idle || rc=$?
     ((rc == 0)) && break
-    ((rc == 2)) && { dump; skip "a Slurm daemon exited at start (logs above)"; }
+    if ((rc == 2)); then
+        dump
+        why="$(grep -h -m 1 'fatal' "$cl/slurmctld.log" "$cl/slurmd.log" 2>/dev/null | head -n 1)"
+        skip "a Slurm daemon exited at start: ${why:-see the logs above}"
+    fi
     ((SECONDS < deadline)) || { dump; skip "node localhost not idle within 60s: $(sinfo -h -N -o '%N %T %E' 2>&1 | head -n 1)"; }
     sleep 0.2
 done
