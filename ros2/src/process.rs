@@ -111,7 +111,11 @@ impl Engine {
                         )
                     })?,
                 };
-                let s = SegmenterModel::open(&dir, &SessionConfig::with_threads(p.threads))
+                // No spin-waiting threads: a robot's cores are shared with the rest of its stack,
+                // and under load two spinning threads ran the default segmenter 2-3x slower than
+                // one (docs/results.md, "The fast default segmenter").
+                let session = SessionConfig { spinning: false, ..SessionConfig::with_threads(p.threads) };
+                let s = SegmenterModel::open(&dir, &session)
                     .with_context(|| format!("loading the segmenter {}", dir.display()))?;
                 Ok(Engine::Model(Box::new(s)))
             }
