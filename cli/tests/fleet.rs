@@ -159,6 +159,26 @@ fn label_through_s3_equals_a_local_run_shards_do_each_photo_once_and_a_killed_sh
         .collect();
     assert_eq!(per.iter().sum::<usize>(), names.len(), "{per:?}");
 
+    // eval with s3:// masks, ground truth and CSV scores as a local eval does.
+    let gt = t.path().join("gt");
+    std::fs::create_dir_all(&gt).unwrap();
+    let gt_loc = st.location(&s3.url("gt")).unwrap();
+    for i in 0..names.len() as u64 {
+        let s = render(&SceneParams { width: 320, height: 240, seed: 100 + i, ..Default::default() });
+        let f = gt.join(format!("frame_{i:03}.png"));
+        image::GrayImage::from_raw(320, 240, s.free.to_u8()).unwrap().save(&f).unwrap();
+        gt_loc.put(&format!("frame_{i:03}.png"), std::fs::read(&f).unwrap(), false).unwrap();
+    }
+    let o = freespace(&["eval", "--pred", local_out.to_str().unwrap(), "--gt", gt.to_str().unwrap()], &[]);
+    assert!(o.status.success(), "local eval: {}", text(&o));
+    let local_eval: Value = serde_json::from_slice(&std::fs::read(local_out.join("eval-log.json")).unwrap()).unwrap();
+    let o = freespace(&["eval", "--pred", &out_url, "--gt", &s3.url("gt"), "--csv", &s3.url("eval/eval.csv")], &env);
+    assert!(o.status.success(), "s3 eval: {}", text(&o));
+    let eval_loc = st.location(&s3.url("eval")).unwrap();
+    let s3_eval: Value = serde_json::from_slice(&eval_loc.read("eval-log.json").unwrap()).unwrap();
+    assert_eq!(s3_eval["summary"], local_eval["summary"]);
+    assert_eq!(eval_loc.read("eval.csv").unwrap(), std::fs::read(local_out.join("eval.csv")).unwrap());
+
     // A rerun of shard 0 does nothing new.
     let o = freespace(&["label", &s3.url("photos"), "--out", &out_url, "--models", &models, "--shard", "0/2"], &env);
     assert!(o.status.success() && text(&o).contains("0 labelled"), "{}", text(&o));
