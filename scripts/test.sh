@@ -3,7 +3,9 @@
 #   1. scripts/setup.sh (idempotent: ONNX Runtime, release build, models);
 #   2. test-only tools: the wasm32 target, the Python `rosbags` writer for robot-log fixtures,
 #      PyPI `cyclonedds` (an independent DDS implementation the ROS 2 node is tested against),
-#      PyPI `kubernetes-validate` (the Kubernetes schemas deploy/k8s is checked against);
+#      PyPI `kubernetes-validate` (the Kubernetes schemas deploy/k8s is checked against), PyPI
+#      `moto[server]` + `boto3` (the loopback S3 server of the object-store tests); the Slurm
+#      test installs Debian's slurm-wlm + munge itself (deploy/slurm/test-cluster.sh);
 #   3. `cargo test --workspace --release --no-fail-fast` (reuses the release build: every test
 #      binary runs even when one fails) and the wasm32 build;
 #   4. the headless-Chromium end-to-end test of the browser demo (FREESPACE_SKIP_BROWSER=1 skips it);
@@ -39,6 +41,10 @@ fi
 if ! "$PYTHON" -c "import cyclonedds" >/dev/null 2>&1; then
     echo "test.sh: installing Eclipse Cyclone DDS for the ROS 2 interoperability tests (PyPI)"
     "$PYTHON" -m pip install --quiet "cyclonedds==11.0.1"
+fi
+if ! "$PYTHON" -c "import moto.server, boto3" >/dev/null 2>&1; then
+    echo "test.sh: installing moto's S3 server for the object-store tests (PyPI)"
+    "$PYTHON" -m pip install --quiet "moto[server]==5.2.1" "boto3==1.43.11"
 fi
 if ! "$PYTHON" -c "import kubernetes_validate, yaml" >/dev/null 2>&1; then
     echo "test.sh: installing kubernetes-validate for the deploy/k8s schema test (PyPI)"

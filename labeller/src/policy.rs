@@ -263,17 +263,28 @@ impl RoleModels {
     /// The roles of the default pipeline that are not filled (depth, semantic prior), with what
     /// the labeller does without them. Empty: the default pipeline runs as measured.
     pub fn missing(&self) -> Vec<MissingRole> {
+        // Hospital mean IoU measured 2026-12-22 (float models, all 65): full 0.838, no depth
+        // 0.809, no semantic prior 0.696 (depth + EfficientNet-Lite0), neither 0.375.
         let mut out = Vec::new();
-        if self.depth.is_none() {
+        let (depth, prior) = (self.depth.is_some(), self.semantic_prior.is_some());
+        if !depth {
             out.push(MissingRole {
                 role: "depth",
-                effect: "no ground plane; free space from colour, location and the prior only",
+                effect: if prior {
+                    "no ground plane; free space from the semantic prior, colour and location: hospital mean IoU 0.809 instead of 0.838"
+                } else {
+                    "no ground plane; free space from colour and location only"
+                },
             });
         }
-        if self.semantic_prior.is_none() {
+        if !prior {
             out.push(MissingRole {
                 role: "semantic prior",
-                effect: "no pretrained floor prior; hospital mean IoU 0.70 with depth and EfficientNet-Lite0, 0.27 without depth",
+                effect: if depth {
+                    "no pretrained floor prior; hospital mean IoU 0.696 with depth and EfficientNet-Lite0 instead of 0.838"
+                } else {
+                    "no pretrained floor prior; hospital mean IoU 0.375 with neither depth nor the prior (EfficientNet-Lite0 only) instead of 0.838"
+                },
             });
         }
         out
