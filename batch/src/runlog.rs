@@ -121,7 +121,9 @@ pub fn eval_summary(images: &[Value]) -> Option<Value> {
 
 /// Combines the run logs `(name, log)` of one command's shards. Items are keyed by `image`; an
 /// item in two logs (a rerun after a change of inputs) counts once, its entry that did the work
-/// kept, and is listed under `duplicates`. `complete` says whether every shard `0..N` is there.
+/// kept, and is listed under `duplicates`. `complete` says whether every shard `0..N` is there
+/// and finished (`shards.unfinished`: shards whose logs all say `"finished": false`, i.e. killed
+/// or still running).
 pub fn merge(logs: &[(String, Value)]) -> Result<Value, MergeError> {
     let first = logs.first().ok_or(MergeError::Empty)?;
     for (name, v) in logs {
@@ -140,6 +142,12 @@ pub fn merge(logs: &[(String, Value)]) -> Result<Value, MergeError> {
     let count = shard_of_log(&first.1).count;
     let present: BTreeSet<u32> = logs.iter().map(|(_, v)| shard_of_log(v).index).collect();
     let missing: Vec<u32> = (0..count).filter(|i| !present.contains(i)).collect();
+    // A shard whose every log says `"finished": false` was killed or is still running: its
+    // items so far count, but the run is not complete (a log without the field is taken as
+    // finished: older logs, and eval's, which are written once at the end).
+    let finished: BTreeSet<u32> =
+        logs.iter().filter(|(_, v)| v["finished"].as_bool() != Some(false)).map(|(_, v)| shard_of_log(v).index).collect();
+    let unfinished: Vec<u32> = present.iter().copied().filter(|i| !finished.contains(i)).collect();
     let mut by_key: BTreeMap<String, Value> = BTreeMap::new();
     let mut duplicates = BTreeSet::new();
     for (_, v) in logs {
@@ -168,8 +176,8 @@ pub fn merge(logs: &[(String, Value)]) -> Result<Value, MergeError> {
     let done = images.iter().filter(|i| i["status"].as_str().is_some_and(|s| DONE.contains(&s))).count();
     let mut out = Map::new();
     out.insert("command".into(), first.1["command"].clone());
-    out.insert("shards".into(), json!({ "count": count, "present": present, "missing": missing }));
-    out.insert("complete".into(), json!(missing.is_empty()));
+    out.insert("shards".into(), json!({ "count": count, "present": present, "missing": missing, "unfinished": unfinished }));
+    out.insert("complete".into(), json!(missing.is_empty() && unfinished.is_empty()));
     out.insert("items".into(), json!(images.len()));
     out.insert("done".into(), json!(done));
     out.insert("counts".into(), json!(counts));
@@ -227,6 +235,24 @@ mod tests {
         assert_eq!(parts["complete"], json!(true));
         let half = merge(&[log(1, 2, vec![all[1].clone()])]).unwrap();
         assert_eq!((half["complete"].clone(), half["shards"]["missing"].clone()), (json!(false), json!([0])));
+    }
+
+    #[test]
+    fn a_killed_shard_leaves_the_merge_incomplete_until_its_rerun_finishes() {
+        let with = |mut l: (String, Value), finished: bool| {
+            l.1["finished"] = json!(finished);
+            l
+        };
+        let killed = with(log(1, 2, vec![item("b", "labelled", 1.0)]), false);
+        let done0 = with(log(0, 2, vec![item("a", "labelled", 1.0)]), true);
+        let m = merge(&[done0.clone(), killed.clone()]).unwrap();
+        assert_eq!((m["complete"].clone(), m["shards"]["unfinished"].clone(), m["shards"]["missing"].clone()), (json!(false), json!([1]), json!([])));
+        assert_eq!(m["counts"], json!({ "labelled": 2 }), "the killed shard's items so far still count");
+        let rerun = with(log(1, 2, vec![item("b", "skipped", 0.0), item("c", "labelled", 2.0)]), true);
+        let m = merge(&[done0, killed, rerun]).unwrap();
+        assert_eq!((m["complete"].clone(), m["shards"]["unfinished"].clone()), (json!(true), json!([])));
+        // A log without the field (eval's, older ones) is finished.
+        assert_eq!(merge(&[log(0, 1, vec![item("a", "labelled", 1.0)])]).unwrap()["complete"], json!(true));
     }
 
     #[test]
