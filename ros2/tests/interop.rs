@@ -6,8 +6,7 @@
 
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use freespace_core::image::RgbImage;
 use freespace_core::scene::{render, SceneParams};
@@ -19,22 +18,11 @@ use serde_json::{json, Value};
 
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/ros2_interop.py");
 
-/// Cyclone DDS on 127.0.0.1 only, unicast discovery to the local participants.
-const CYCLONE_LOOPBACK: &str = r#"<CycloneDDS><Domain id="any"><General><Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex><Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"#;
+mod common;
 
 /// Whether the interop tests can run; `false` means skip (after printing why).
 fn cyclonedds_available(name: &str) -> bool {
-    let ok = Command::new("python3").arg(SCRIPT).arg("--check").status().map(|s| s.success());
-    let why = match ok {
-        Ok(true) => return true,
-        Ok(false) => "the Python package cyclonedds cannot be imported (pip install cyclonedds)".to_string(),
-        Err(e) => format!("python3 cannot be run ({e})"),
-    };
-    if std::env::var("FREESPACE_REQUIRE_ROS2_INTEROP").is_ok_and(|v| v == "1") {
-        panic!("{name}: FREESPACE_REQUIRE_ROS2_INTEROP=1 but {why}");
-    }
-    eprintln!("SKIP {name}: {why}");
-    false
+    common::cyclonedds_available(SCRIPT, name)
 }
 
 /// A domain of this test run, 100–199 (clear of domain 0 and of a parallel run with another
@@ -54,33 +42,9 @@ fn config(models: &Path, domain_id: u16, params: Params) -> NodeConfig {
 
 /// Runs the script on `plan`; returns result.json.
 fn run_script(dir: &Path, plan: &Value) -> Value {
-    let plan_path = dir.join("plan.json");
-    std::fs::write(&plan_path, serde_json::to_vec_pretty(plan).unwrap()).unwrap();
-    let xml = dir.join("cyclonedds.xml");
-    std::fs::write(&xml, CYCLONE_LOOPBACK).unwrap();
-    let out = dir.join("out");
-    let mut child = Command::new("python3")
-        .arg(SCRIPT)
-        .arg("--plan")
-        .arg(&plan_path)
-        .arg("--out")
-        .arg(&out)
-        .env("CYCLONEDDS_URI", format!("file://{}", xml.display()))
-        .spawn()
-        .expect("python3 runs");
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > Duration::from_secs(90) {
-            let _ = child.kill();
-            panic!("the Cyclone DDS script ran past 90 s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = common::run_peer(SCRIPT, dir, plan, Duration::from_secs(90)).unwrap_or_else(|e| panic!("the Cyclone DDS script: {e}"));
     assert!(status.success(), "the Cyclone DDS script failed: {status}");
-    serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap()
+    common::result(dir)
 }
 
 fn write_rgb(dir: &Path, name: &str, rgb: &RgbImage) -> PathBuf {

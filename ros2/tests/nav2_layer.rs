@@ -9,8 +9,7 @@
 //! FREESPACE_REQUIRE_ROS2_INTEROP=1.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use freespace_core::cloud::Decimation;
 use freespace_core::scene::{render, Scene, SceneParams};
@@ -21,21 +20,10 @@ use serde_json::{json, Value};
 
 const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/nav2_layer_peer.py");
 
-/// Cyclone DDS on 127.0.0.1 only, unicast discovery to the local participants.
-const CYCLONE_LOOPBACK: &str = r#"<CycloneDDS><Domain id="any"><General><Interfaces><NetworkInterface address="127.0.0.1"/></Interfaces><AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex><MaxAutoParticipantIndex>30</MaxAutoParticipantIndex><Peers><Peer address="127.0.0.1"/></Peers></Discovery></Domain></CycloneDDS>"#;
+mod common;
 
 fn cyclonedds_available(name: &str) -> bool {
-    let ok = Command::new("python3").arg(SCRIPT).arg("--check").status().map(|s| s.success());
-    let why = match ok {
-        Ok(true) => return true,
-        Ok(false) => "the Python package cyclonedds cannot be imported (pip install cyclonedds)".to_string(),
-        Err(e) => format!("python3 cannot be run ({e})"),
-    };
-    if std::env::var("FREESPACE_REQUIRE_ROS2_INTEROP").is_ok_and(|v| v == "1") {
-        panic!("{name}: FREESPACE_REQUIRE_ROS2_INTEROP=1 but {why}");
-    }
-    eprintln!("SKIP {name}: {why}");
-    false
+    common::cyclonedds_available(SCRIPT, name)
 }
 
 /// A domain of its own per test (`offset` 0..9), 200–229 (DDS maps ids above 232 to ports out
@@ -71,38 +59,13 @@ fn run(tmp: &Path, models: &Path, domain_id: u16, params: Params, plan: Value) -
     .into_iter()
     .chain(plan.as_object().unwrap().clone())
     .collect::<serde_json::Map<_, _>>();
-    let plan_path = tmp.join("plan.json");
-    std::fs::write(&plan_path, serde_json::to_vec_pretty(&plan).unwrap()).unwrap();
-    let xml = tmp.join("cyclonedds.xml");
-    std::fs::write(&xml, CYCLONE_LOOPBACK).unwrap();
-    let out = tmp.join("out");
-    std::fs::create_dir_all(&out).unwrap();
-    let mut child = Command::new("python3")
-        .arg(SCRIPT)
-        .arg("--plan")
-        .arg(&plan_path)
-        .arg("--out")
-        .arg(&out)
-        .env("CYCLONEDDS_URI", format!("file://{}", xml.display()))
-        .spawn()
-        .expect("python3 runs");
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > Duration::from_secs(120) {
-            let _ = child.kill();
-            panic!("the layer peer ran past 120 s");
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = common::run_peer(SCRIPT, tmp, &Value::Object(plan), Duration::from_secs(120));
     let stats = running.stats();
     running.stop().unwrap();
     eprintln!("node: {}", stats.line());
+    let status = status.unwrap_or_else(|e| panic!("the layer peer: {e}"));
     assert!(status.success(), "the layer peer failed: {status}");
-    let result: Value = serde_json::from_slice(&std::fs::read(out.join("result.json")).unwrap()).unwrap();
-    (result, stats)
+    (common::result(tmp), stats)
 }
 
 fn scene(w: usize, h: usize, seed: u64) -> Scene {

@@ -30,14 +30,8 @@ import struct
 import sys
 import time
 
-
-def check():
-    try:
-        import cyclonedds  # noqa: F401
-    except Exception as e:  # noqa: BLE001
-        print(f"cyclonedds unavailable: {e}", file=sys.stderr)
-        return 1
-    return 0
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import ros2_types  # noqa: E402
 
 
 def inspect(mask, conf, cloud, label_ids, plan, truth):
@@ -151,10 +145,7 @@ def main():
     ap.add_argument("--out")
     a = ap.parse_args()
     if a.check:
-        sys.exit(check())
-
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import ros2_types
+        sys.exit(ros2_types.check())
 
     t = ros2_types.load()
     Policy, Qos, DomainParticipant, DataWriter, DataReader, Topic, duration = (

@@ -25,15 +25,8 @@ import os
 import sys
 import time
 
-
-def check():
-    try:
-        import cyclonedds.idl  # noqa: F401
-        import cyclonedds.domain  # noqa: F401
-    except Exception as e:  # noqa: BLE001
-        print(f"cyclonedds cannot be imported: {e}", file=sys.stderr)
-        return 3
-    return 0
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import ros2_types  # noqa: E402
 
 
 def main():
@@ -44,10 +37,7 @@ def main():
     ap.add_argument("--stream")
     a = ap.parse_args()
     if a.check:
-        sys.exit(check())
-
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    import ros2_types
+        sys.exit(ros2_types.check())
 
     t = ros2_types.load()
     Policy, Qos, DomainParticipant, DataWriter, DataReader, Topic, duration = (

@@ -3,8 +3,20 @@ type names as ROS 2's rosidl generates them: `pkg::msg::dds_::Type_`). Imported 
 ros2_interop.py and nav2_layer_peer.py; `load()` imports cyclonedds, so `--check` can run first.
 """
 
+import sys
 from dataclasses import dataclass, field
 from types import SimpleNamespace
+
+
+def check():
+    """Exit status for `--check`: 0 when cyclonedds imports, 3 (with the reason) otherwise."""
+    try:
+        import cyclonedds.domain  # noqa: F401
+        import cyclonedds.idl  # noqa: F401
+    except Exception as e:  # noqa: BLE001
+        print(f"cyclonedds cannot be imported: {e}", file=sys.stderr)
+        return 3
+    return 0
 
 
 def load():
