@@ -255,13 +255,14 @@ fn grid_with_origin(header: &Header, grid: &GroundGrid, o: [f64; 3], q: [f64; 4]
 /// x, y, z at offsets 0, 4, 8 (little-endian), `point_step` 12, `is_dense` false when a point is
 /// NaN.
 pub fn cloud_msg(header: &Header, width: usize, height: usize, points: &[[f32; 3]]) -> PointCloud2 {
-    let mut data = Vec::with_capacity(points.len() * 12);
+    let mut data = vec![0u8; points.len() * 12];
     let mut dense = true;
-    for p in points {
-        dense &= p.iter().all(|v| v.is_finite());
-        for v in p {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
+    for (out, p) in data.chunks_exact_mut(12).zip(points) {
+        // A point is all NaN or all finite (organized_points), so x alone decides.
+        dense &= p[0].is_finite();
+        out[0..4].copy_from_slice(&p[0].to_le_bytes());
+        out[4..8].copy_from_slice(&p[1].to_le_bytes());
+        out[8..12].copy_from_slice(&p[2].to_le_bytes());
     }
     let field = |name: &str, offset: u32| PointField { name: name.into(), offset, datatype: PointField::FLOAT32, count: 1 };
     PointCloud2 {

@@ -341,9 +341,19 @@ pub struct LayerInputs {
 /// Builds [`LayerInputs`]: `d` picks the same pixels for all three.
 pub fn layer_inputs(header: &Header, d: &Decimation, mask: &Mask, score: Option<&[f32]>, points: Option<&[[f32; 3]]>) -> LayerInputs {
     let (ow, oh) = d.output;
-    let m: Vec<bool> = if d.factor == 1 { mask.as_slice().to_vec() } else { d.sample(mask.as_slice()) };
-    let s: Option<Vec<f32>> = score.filter(|s| s.len() == mask.as_slice().len()).map(|s| if d.factor == 1 { s.to_vec() } else { d.sample(s) });
-    let conf = confidence(&m, s.as_deref());
+    let sampled;
+    let m: &[bool] = if d.factor == 1 {
+        mask.as_slice()
+    } else {
+        sampled = d.sample(mask.as_slice());
+        &sampled
+    };
+    let score = score.filter(|s| s.len() == mask.as_slice().len());
+    let conf = match score {
+        Some(s) if d.factor == 1 => confidence(m, Some(s)),
+        Some(s) => confidence(m, Some(&d.sample(s))),
+        None => confidence(m, None),
+    };
     LayerInputs {
         mask: convert::mono8(header, ow, oh, m.iter().map(|&f| f as u8).collect()),
         confidence: convert::mono8(header, ow, oh, conf),
