@@ -717,10 +717,11 @@ impl Annotator<'_> {
         match self.nearest_depth(stamp).cloned() {
             Some(d) if (d.width(), d.height()) == (rgb.width(), rgb.height()) => self.submit(seq, header, rgb, Some(d), camera),
             Some(d) => {
+                // As the node: counted, and the frame labelled without the depth that does not fit.
                 let e = InputError::DepthSize { dw: d.width(), dh: d.height(), iw: rgb.width(), ih: rgb.height() };
-                self.reject(&e, &header.stamp);
-                self.skip(seq);
-                Ok(())
+                *self.report.rejected.entry(e.kind().to_string()).or_default() += 1;
+                self.problem(format!("{}: frame {}.{:09}: {e}; labelled without depth", self.path.display(), header.stamp.sec, header.stamp.nanosec));
+                self.submit(seq, header, rgb, None, camera)
             }
             None => {
                 self.report.unpaired += 1;

@@ -936,12 +936,17 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                     }
                 }
             }
-            for f in paired {
+            for mut f in paired {
                 if let Some(d) = &f.depth {
                     if (d.width(), d.height()) != (f.rgb.width(), f.rgb.height()) {
+                        // Counted and logged (throttled); the frame is still labelled, without
+                        // the depth that does not fit it.
                         let e = InputError::DepthSize { dw: d.width(), dh: d.height(), iw: f.rgb.width(), ih: f.rgb.height() };
-                        warn(&e, "image", &f.header.stamp);
-                        continue;
+                        let n = stats.warn(e.kind());
+                        if worth_logging(n) {
+                            log(format!("warning: image {}.{:09}: {e}; labelled without depth ({} #{n})", f.header.stamp.sec, f.header.stamp.nanosec, e.kind()));
+                        }
+                        f.depth = None;
                     }
                 }
                 submit(f);

@@ -272,7 +272,7 @@ fn bad_input_is_counted_and_the_next_frame_processed() {
                     bad(raw_image(img, &short, 0, 0, "rgb8", 0, 104, "cam")),
                     bad(raw_image(img, &short, 20000, 20000, "rgb8", 60000, 105, "cam")),
                     bad(raw_image(dep, &short, w, h, "16UC1", w * 2, 106, "depth")),
-                    {"messages": [raw_image(dep, &small_depth, 32, 32, "16UC1", 64, 107, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, 107, "cam")], "gap_s": 0.1},
+                    {"messages": [raw_image(dep, &small_depth, 32, 32, "16UC1", 64, 107, "depth"), raw_image(img, &rgb, w, h, "rgb8", w * 3, 107, "cam")], "gap_s": 0.1, "await": {"sec": 107, "nanosec": 250_000_000}},
                     bad(info(108, &json!([0, 0, 0, 0, 0, 0, 0, 0, 0]))),
                     bad(info(109, &json!([f64::MAX, 0, 1e30, 0, -5.0, 0, 0, 0, 1]))),
                     good(110),
@@ -301,10 +301,12 @@ fn bad_input_is_counted_and_the_next_frame_processed() {
     assert_eq!(counter(st, "warnings"), stats.warnings_total(), "{st} vs {stats:?}");
     assert!(counter(st, "warnings.bad_encoding") >= 1 && counter(st, "warnings.bad_camera_info") >= 2, "{st}");
     assert!(stats.warnings_of("bad_size") >= 2, "zero-size and huge: {stats:?}");
-    for sec in 101..=107 {
+    for sec in 101..=106 {
         assert!(mask_of(&result, sec).is_none(), "a mask was published for bad frame {sec}");
         assert!(grid_of(&result, sec).is_none(), "a grid was published for bad frame {sec}");
     }
+    // A depth image of another size is counted, and its frame is labelled without it.
+    assert!(mask_of(&result, 107).is_some(), "the frame whose depth has another size was not labelled: {stats:?}");
     check_label_info(&result);
 
     // CompressedImage: a truncated JPEG is a warning, the next JPEG a mask.
