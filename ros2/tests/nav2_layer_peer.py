@@ -230,21 +230,39 @@ def main():
         w_ = writer(topic, ty)
         while not w_.get_matched_subscriptions() and time.time() < deadline:
             time.sleep(0.02)
+    def send_camera_info(fr):
+        ci = fr["camera_info"]
+        k = [float(v) for v in ci["k"]]
+        writer(topics["camera_info"], t.CameraInfo).write(t.CameraInfo(
+            header=t.Header(stamp=t.Time(sec=fr["sec"], nanosec=fr["nanosec"]), frame_id=fr["frame_id"]),
+            height=ci["height"], width=ci["width"], distortion_model="plumb_bob", d=[0.0] * 5, k=k,
+            r=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
+            p=[k[i // 4 * 3 + i % 4] if i % 4 < 3 else 0.0 for i in range(12)]))
+
+    # The node has the CameraInfo before the first image: its /diagnostics counts it (a
+    # condition the node reports, not a pause).
+    with_info = [fr for fr in plan["frames"] if fr.get("camera_info")]
+    if with_info:
+        reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10), Policy.Durability.Volatile)
+        diag = DataReader(dp, Topic(dp, dds(topics.get("diagnostics", "/diagnostics")), t.DiagnosticArray), qos=reliable)
+        seen = False
+        while not seen and time.time() < deadline:
+            send_camera_info(with_info[0])
+            for d in diag.take(N=10):
+                for st in d.status:
+                    v = {kv.key: kv.value for kv in st.values}
+                    seen |= int(v.get("camera_info_received", "0")) >= 1
+            time.sleep(0.1)
+        if not seen:
+            print("timed out waiting for /diagnostics to count the CameraInfo", file=sys.stderr)
     for fr in plan["frames"]:
         key = (fr["sec"], fr["nanosec"])
         while key not in joined and time.time() < deadline:
             if fr.get("camera_info"):
-                ci = fr["camera_info"]
-                k = [float(v) for v in ci["k"]]
-                writer(topics["camera_info"], t.CameraInfo).write(t.CameraInfo(
-                    header=t.Header(stamp=t.Time(sec=fr["sec"], nanosec=fr["nanosec"]), frame_id=fr["frame_id"]),
-                    height=ci["height"], width=ci["width"], distortion_model="plumb_bob", d=[0.0] * 5, k=k,
-                    r=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0],
-                    p=[k[i // 4 * 3 + i % 4] if i % 4 < 3 else 0.0 for i in range(12)]))
+                send_camera_info(fr)
             if fr.get("depth"):
+                # The node holds the image until its depth arrives (pairing by stamp).
                 writer(topics["depth"], t.Image).write(image(fr["depth"], fr["sec"], fr["nanosec"], fr["frame_id"]))
-            if fr.get("camera_info") or fr.get("depth"):
-                time.sleep(0.05)
             writer(topics["image"], t.Image).write(image(fr, fr["sec"], fr["nanosec"], fr["frame_id"]))
             t_next = time.time() + 1.0
             while time.time() < t_next and key not in joined:
