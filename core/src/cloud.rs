@@ -172,12 +172,7 @@ pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSo
     // Relative depth is read as `DepthMap::normalised` gives it (valid median at the reference),
     // folded into one factor instead of a copy of the map.
     let depth = depth.filter(|d| d.width() > 0 && d.height() > 0);
-    let k = match depth {
-        Some(d) if d.scale() == crate::image::DepthScale::Relative => {
-            d.median_valid().map_or(metres_per_unit, |m| RELATIVE_REFERENCE_M / m * metres_per_unit)
-        }
-        _ => metres_per_unit,
-    };
+    let k = depth.map_or(1.0, normalisation) * metres_per_unit;
     // The depth pixel and the ray (z = 1) of each output column and row: the depth at its own
     // resolution, nearest; `back_project(u, v, z) = [rx(u) z, ry(v) z, z]`.
     let (dw, dh) = depth.map_or((1, 1), |d| (d.width(), d.height()));
@@ -216,13 +211,22 @@ pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSo
     out
 }
 
+/// The factor `DepthMap::normalised` applies (relative depth: its valid median to
+/// [`RELATIVE_REFERENCE_M`]; metric: 1), without the copy of the map.
+fn normalisation(depth: &DepthMap) -> f32 {
+    match depth.scale() {
+        crate::image::DepthScale::Relative => depth.median_valid().map_or(1.0, |m| RELATIVE_REFERENCE_M / m),
+        crate::image::DepthScale::Metric => 1.0,
+    }
+}
+
 /// Metres per unit of relative depth from the floor itself: the median, over the free pixels
 /// (every `step`-th in each direction), of the distance at which the pixel's ray meets `floor`
 /// (camera frame, metres) over the pixel's normalised depth. What scales monocular depth when no
 /// fitted plane does (a plane rejected by the mount, or none fitted). `None` with fewer than 16
 /// usable pixels.
 pub fn floor_scale(mask: &crate::image::Mask, depth: &DepthMap, intrinsics: &Intrinsics, floor: &Plane, step: usize) -> Option<f32> {
-    let depth = depth.normalised(RELATIVE_REFERENCE_M);
+    let k = normalisation(depth);
     let (w, h) = (mask.width(), mask.height());
     let (dw, dh) = (depth.width(), depth.height());
     if w == 0 || h == 0 || dw == 0 || dh == 0 {
@@ -236,8 +240,9 @@ pub fn floor_scale(mask: &crate::image::Mask, depth: &DepthMap, intrinsics: &Int
             if !mask.get(u, v) {
                 continue;
             }
-            let z = depth.get((u * dw / w).min(dw - 1), (v * dh / h).min(dh - 1));
-            if !DepthMap::is_valid(z) {
+            let raw = depth.get((u * dw / w).min(dw - 1), (v * dh / h).min(dh - 1));
+            let z = raw * k;
+            if !DepthMap::is_valid(raw) || !DepthMap::is_valid(z) {
                 continue;
             }
             let r = intrinsics.back_project(u as f32, v as f32, 1.0);
