@@ -179,8 +179,10 @@ fn check(log: &Path, annotated: &Path, want: &[Vec<u8>], tmp: &Path, require_fre
         assert_eq!(g["cells"].as_u64(), Some(gw * gh), "{name} frame {i}");
         let (free, occ, unk) = (g["free"].as_u64().unwrap(), g["occupied"].as_u64().unwrap(), g["unknown"].as_u64().unwrap());
         assert_eq!(free + occ + unk, gw * gh, "{name} frame {i}: values other than 0, 100, -1");
-        assert!(unk < gw * gh, "{name} frame {i}: nothing of the floor seen");
         if require_free {
+            // The grid marks what free pixels see (unknown behind obstacles), so a mask without
+            // free space (the degraded RGB-only labeller) leaves it all unknown.
+            assert!(unk < gw * gh, "{name} frame {i}: nothing of the floor seen");
             assert!(free > 0, "{name} frame {i}: free pixels but no free cell");
         }
     }
@@ -238,7 +240,10 @@ fn annotated_logs_read_back_with_rosbags_and_match_freespace_label() {
     let r: Value = serde_json::from_slice(&std::fs::read(rb.join("result.json")).unwrap()).unwrap();
     let (a, b) = (grid_digests(&without), grid_digests(&r));
     assert_eq!(b.len(), 3);
-    assert!(a.iter().zip(&b).all(|(x, y)| x != y), "a CameraInfo with half the focal length left a grid unchanged");
+    // (Without free space the grids are all unknown whatever the intrinsics.)
+    if missing.is_empty() {
+        assert!(a.iter().zip(&b).all(|(x, y)| x != y), "a CameraInfo with half the focal length left a grid unchanged");
+    }
 }
 
 #[test]
