@@ -42,6 +42,21 @@ pub enum SceneKind {
     Room,
 }
 
+/// Which floors a scene draws (textures, colours, gloss).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Appearance {
+    /// Tiles, wood planks, linoleum and carpet in greys, beiges and browns, matt to half-gloss:
+    /// the floors of every fixture and test so far (and common in the photos models are
+    /// trained on).
+    #[default]
+    Standard,
+    /// Floors unlike [`Appearance::Standard`]'s: glossy epoxy in saturated colours with painted
+    /// lane lines, terrazzo with contrasting chips, large diagonal high-contrast checkers and
+    /// studded rubber in bright colours; gloss up to 1 (strong lamp highlights). Walls, doors,
+    /// lamps and obstacles are drawn as for `Standard`. A building to adapt to (`core::drive`).
+    Unfamiliar,
+}
+
 /// What to render. Every value is accepted: out-of-range or non-finite values are clamped or
 /// replaced by their default as documented per field, so [`render`] never panics.
 #[derive(Debug, Clone, PartialEq)]
@@ -73,6 +88,16 @@ pub struct SceneParams {
     /// Vary brightness and colour temperature per scene. Default true (photos differ in
     /// exposure and white balance); `false` gives a neutral, fixed exposure target.
     pub lighting_variation: bool,
+    /// Which floors to draw. Default [`Appearance::Standard`] (the same bytes as before the
+    /// option existed).
+    pub appearance: Appearance,
+    /// Add raised horizontal surfaces a robot cannot drive on, whose flat tops a floor
+    /// detector can take for floor: a low table or bed (top 0.38–0.55 m) just beyond the floor
+    /// strip in front of the camera, a bench (0.40–0.48 m) along a wall and a window sill or
+    /// window seat (0.30–0.55 m, 0.22–0.38 m deep) along another, each a solid body standing
+    /// on the floor, their tops often in floor colours. Default false (the same bytes as
+    /// before the option existed); [`Scene::raised_tops`] gives their tops' pixels.
+    pub raised_surfaces: bool,
 }
 
 impl Default for SceneParams {
@@ -88,6 +113,8 @@ impl Default for SceneParams {
             max_obstacles: 4,
             sensor_noise: true,
             lighting_variation: true,
+            appearance: Appearance::Standard,
+            raised_surfaces: false,
         }
     }
 }
@@ -131,6 +158,40 @@ impl Scene {
     pub fn floor_plane_camera(&self) -> ([f32; 3], f32) {
         let (s, c) = self.pitch_down_deg.to_radians().sin_cos();
         ([0.0, -c, -s], self.camera_height_m)
+    }
+
+    /// Pixels whose first hit is the flat top of something standing on the floor, at least
+    /// `min_height_m` above it: a table, bench, sill or box top seen from above (the raised
+    /// surfaces of [`SceneParams::raised_surfaces`], and any table or box below the camera).
+    /// An obstacle pixel counts when its exact 3-D point lies at the height of the obstacle
+    /// pixels above and below it (within 0.2 mm; on a vertical face one row apart differs by
+    /// `depth / fy`), so the outermost row of a top, next to a side face, does not.
+    pub fn raised_tops(&self, min_height_m: f32) -> Mask {
+        let (w, h) = (self.free.width(), self.free.height());
+        let k = &self.intrinsics;
+        let height = |x: usize, y: usize| {
+            let p = k.back_project(x as f32 + 0.5, y as f32 + 0.5, self.depth_exact.get(x, y));
+            self.height_above_floor(p)
+        };
+        let mut m = Mask::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                if !self.obstacles.get(x, y) {
+                    continue;
+                }
+                let hh = height(x, y);
+                if hh < min_height_m {
+                    continue;
+                }
+                let rows = [y.checked_sub(1), (y + 1 < h).then_some(y + 1)];
+                let near: Vec<f32> =
+                    rows.into_iter().flatten().filter(|&yy| self.obstacles.get(x, yy)).map(|yy| height(x, yy)).collect();
+                if !near.is_empty() && near.iter().all(|v| (v - hh).abs() < 2e-4) {
+                    m.set(x, y, true);
+                }
+            }
+        }
+        m
     }
 }
 
@@ -557,6 +618,14 @@ enum FloorKind {
     Wood,
     Linoleum,
     Carpet,
+    /// [`Appearance::Unfamiliar`]: glossy resin with painted lines at constant `v`.
+    Epoxy,
+    /// [`Appearance::Unfamiliar`]: chips of two contrasting colours in a base.
+    Terrazzo,
+    /// [`Appearance::Unfamiliar`]: a checkerboard at 45° to the walls.
+    Checker,
+    /// [`Appearance::Unfamiliar`]: rubber with a square grid of round studs.
+    Studs,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -728,6 +797,43 @@ impl Look {
                         + 0.30 * (fibre - 0.5) * detail(fp, 0.01)
                         + 0.1 * (blot - 0.5),
                 )
+            }
+            FloorKind::Epoxy => {
+                let mottle = vnoise(u * 0.7, v * 0.7, seed ^ 0x1a1);
+                let base = scale(f.c0, 1.0 + 0.08 * (mottle - 0.5));
+                let fs = v / f.len - ffloor(v / f.len);
+                let d = fs.min(1.0 - fs) * f.len;
+                mix(base, f.line_col, line_cov(d, f.line_w * 0.5, fp, f.len))
+            }
+            FloorKind::Terrazzo => {
+                let w = detail(fp, 0.02);
+                let big = vnoise(u * 5.0, v * 5.0, seed ^ 0x1b1);
+                let a = smoothstep(0.70, 0.74, vnoise(u * 45.0, v * 45.0, seed ^ 0x1c1));
+                let b = smoothstep(0.74, 0.78, vnoise(u * 70.0 + 3.1, v * 70.0, seed ^ 0x1d1));
+                let base = scale(f.c0, 1.0 + 0.06 * (big - 0.5));
+                let base = mix(base, f.c1, a * w + 0.16 * (1.0 - w));
+                mix(base, f.line_col, b * w + 0.10 * (1.0 - w))
+            }
+            FloorKind::Checker => {
+                let r = std::f32::consts::FRAC_1_SQRT_2 / f.size;
+                let (p, q) = ((u + v) * r, (u - v) * r);
+                let (ip, iq) = (ffloor(p), ffloor(q));
+                let (fp_, fq) = (p - ip, q - iq);
+                let odd = ((ip as i64).wrapping_add(iq as i64)) & 1 == 1;
+                let base = if odd { f.c1 } else { f.c0 };
+                // Pixels across an edge, and far pixels spanning many squares, get the mean.
+                let d = fp_.min(1.0 - fp_).min(fq).min(1.0 - fq) * f.size;
+                let t = (0.5 - d / fp.max(1e-6))
+                    .clamp(0.0, 1.0)
+                    .max((fp / f.size).clamp(0.0, 1.0));
+                mix(base, mix(f.c0, f.c1, 0.5), t * 0.5)
+            }
+            FloorKind::Studs => {
+                let (tu, tv) = (u / f.size, v / f.size);
+                let (du, dv) = (tu - ffloor(tu) - 0.5, tv - ffloor(tv) - 0.5);
+                let r = (du * du + dv * dv).sqrt() * f.size;
+                let cov = line_cov(r, f.size * 0.3, fp, f.size * 0.9);
+                mix(f.c0, f.c1, cov)
             }
         };
         let fine = vnoise(x * 37.0, z * 37.0, seed ^ 0xaa);
@@ -978,13 +1084,66 @@ fn build_world(p: &SceneParams, c: &Clamped, k: &Intrinsics, rng: &mut Rng) -> W
         sin: pose.lat.1,
     };
 
-    let obstacles = place_obstacles(&shell, &pose, &clear, c, p.kind, &mut lay, &mut app);
+    let mut obstacles = place_obstacles(&shell, &pose, &clear, c, p.kind, &mut lay, &mut app);
+    if p.raised_surfaces {
+        // From its own generator, after everything else: the other draws keep their values.
+        place_raised(&shell, &pose, d_bottom.min(2.5), p.kind, &mut Rng::new(p.seed ^ 0x5a15_be4c), &mut obstacles);
+    }
     let look = make_look(p, &shell, &mut app);
     World {
         shell,
         pose,
         obstacles,
         look,
+    }
+}
+
+/// The raised surfaces of [`SceneParams::raised_surfaces`], added to `out` where they fit
+/// (inside the walls, clear of `out` and of the floor strip up to `d_near` metres ahead, where
+/// the bottom image rows meet the floor): a low table or bed ahead, a bench and a sill along
+/// walls. Solid bodies (shaded as plastic bins: flat colour, darker rim).
+fn place_raised(shell: &Shell, pose: &Pose, d_near: f32, kind: SceneKind, r: &mut Rng, out: &mut Vec<Obstacle>) {
+    let near_len = d_near + 0.25;
+    let (nx, nz) = pose.ground((near_len - 0.3) / 2.0, 0.0);
+    let near = Rect { cx: nx, cz: nz, hx: 0.45, hz: (near_len + 0.3) / 2.0, cos: pose.lat.0, sin: pose.lat.1 };
+    let walls = match kind {
+        SceneKind::Corridor => 2,
+        SceneKind::Room => 4,
+    };
+    // (width, depth, height, colour, against a wall)
+    let table = (r.range_f32(0.9, 1.6), r.range_f32(0.5, 0.9), r.range_f32(0.38, 0.55), jpick(r, &FLOOR_COLOURS, 0.06), false);
+    let bench = (r.range_f32(1.2, 2.2), r.range_f32(0.35, 0.45), r.range_f32(0.40, 0.48), jitter(r, [0.55, 0.40, 0.25], 0.1), true);
+    let sill = (r.range_f32(1.0, 2.5), r.range_f32(0.22, 0.38), r.range_f32(0.30, 0.55), jitter(r, [0.85, 0.83, 0.78], 0.05), true);
+    for (w, d, h, color, against_wall) in [table, bench, sill] {
+        let mut placed = None;
+        for _ in 0..40 {
+            let rect = if against_wall {
+                let (gx, gz) = pose.ground(r.range_f32(1.0, 5.0), 0.0);
+                let (hx, hz) = (w / 2.0, d / 2.0);
+                match r.below(walls) {
+                    0 => Rect { cx: shell.x0 + hz + 0.01, cz: gz, hx, hz, cos: 0.0, sin: -1.0 },
+                    1 => Rect { cx: shell.x1 - hz - 0.01, cz: gz, hx, hz, cos: 0.0, sin: 1.0 },
+                    2 => Rect { cx: gx, cz: shell.z0 + hz + 0.01, hx, hz, cos: 1.0, sin: 0.0 },
+                    _ => Rect { cx: gx, cz: shell.z1 - hz - 0.01, hx, hz, cos: -1.0, sin: 0.0 },
+                }
+            } else {
+                let f = near_len + d / 2.0 + r.range_f32(0.0, 0.8);
+                let (gx, gz) = pose.ground(f, r.range_f32(-0.4, 0.4));
+                let yaw = r.range_f32(-0.25, 0.25);
+                // The table's long side faces the camera.
+                let (s, co) = (yaw.sin(), yaw.cos());
+                let (cs, sn) = (co * pose.lat.0 - s * pose.lat.1, co * pose.lat.1 + s * pose.lat.0);
+                Rect { cx: gx, cz: gz, hx: w / 2.0, hz: d / 2.0, cos: cs, sin: sn }
+            };
+            let inside = rect.corners().iter().all(|&(x, z)| shell.contains(x, z, 0.005));
+            if inside && !rect.overlaps(&near, 0.0) && out.iter().all(|o| !rect.overlaps(&o.bound.r, 0.08)) {
+                placed = Some(rect);
+                break;
+            }
+        }
+        let Some(rect) = placed else { continue };
+        let bound = Part { r: rect, y0: 0.0, y1: h };
+        out.push(Obstacle { kind: ObsKind::Bin, bound, parts: vec![(bound, PartMat::Body)], color, color2: scale(color, 0.7) });
     }
 }
 
@@ -1115,63 +1274,135 @@ fn place_obstacles(
             }
         }
         let Some(rect) = placed else { continue };
-        let bound = Part {
-            r: rect,
-            y0: 0.0,
-            y1: h,
-        };
-        let (color, color2) = match ok {
-            ObsKind::Cardboard => (
-                jitter(app, [0.62, 0.46, 0.30], 0.08),
-                jitter(app, [0.78, 0.66, 0.46], 0.06),
-            ),
-            ObsKind::Cupboard => (jpick(app, &OBSTACLE_COLOURS, 0.06), [0.65, 0.65, 0.67]),
-            ObsKind::Table => (jpick(app, &OBSTACLE_COLOURS, 0.06), [0.2, 0.2, 0.2]),
-            ObsKind::Bin => (jpick(app, &PLASTIC_COLOURS, 0.06), [0.2, 0.2, 0.2]),
-        };
-        let parts = if ok == ObsKind::Table {
-            let thick = lay.range_f32(0.025, 0.05);
-            let leg = lay.range_f32(0.035, 0.06) / 2.0;
-            let mut parts = vec![(
-                Part {
-                    r: rect,
-                    y0: h - thick,
-                    y1: h,
-                },
-                PartMat::TableTop,
-            )];
-            let (ix, iz) = (rect.hx - 0.03 - leg, rect.hz - 0.03 - leg);
-            for (sx, sz) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
-                let (lx, lz) = (sx * ix, sz * iz);
-                let r = Rect {
-                    cx: rect.cx + lx * rect.cos - lz * rect.sin,
-                    cz: rect.cz + lx * rect.sin + lz * rect.cos,
-                    hx: leg,
-                    hz: leg,
-                    ..rect
-                };
-                parts.push((
-                    Part {
-                        r,
-                        y0: 0.0,
-                        y1: h - thick,
-                    },
-                    PartMat::Leg,
-                ));
-            }
-            parts
-        } else {
-            vec![(bound, PartMat::Body)]
-        };
-        out.push(Obstacle {
-            kind: ok,
-            bound,
-            parts,
-            color,
-            color2,
-        });
+        out.push(furnish(ok, rect, h, lay, app));
     }
     out
+}
+
+/// The obstacle of kind `ok` on footprint `rect`, `h` tall: its parts (a table's top and legs,
+/// sizes from `lay`) and colours (from `app`).
+fn furnish(ok: ObsKind, rect: Rect, h: f32, lay: &mut Rng, app: &mut Rng) -> Obstacle {
+    let bound = Part {
+        r: rect,
+        y0: 0.0,
+        y1: h,
+    };
+    let (color, color2) = match ok {
+        ObsKind::Cardboard => (
+            jitter(app, [0.62, 0.46, 0.30], 0.08),
+            jitter(app, [0.78, 0.66, 0.46], 0.06),
+        ),
+        ObsKind::Cupboard => (jpick(app, &OBSTACLE_COLOURS, 0.06), [0.65, 0.65, 0.67]),
+        ObsKind::Table => (jpick(app, &OBSTACLE_COLOURS, 0.06), [0.2, 0.2, 0.2]),
+        ObsKind::Bin => (jpick(app, &PLASTIC_COLOURS, 0.06), [0.2, 0.2, 0.2]),
+    };
+    let parts = if ok == ObsKind::Table {
+        let thick = lay.range_f32(0.025, 0.05);
+        let leg = lay.range_f32(0.035, 0.06) / 2.0;
+        let mut parts = vec![(
+            Part {
+                r: rect,
+                y0: h - thick,
+                y1: h,
+            },
+            PartMat::TableTop,
+        )];
+        let (ix, iz) = (rect.hx - 0.03 - leg, rect.hz - 0.03 - leg);
+        for (sx, sz) in [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)] {
+            let (lx, lz) = (sx * ix, sz * iz);
+            let r = Rect {
+                cx: rect.cx + lx * rect.cos - lz * rect.sin,
+                cz: rect.cz + lx * rect.sin + lz * rect.cos,
+                hx: leg,
+                hz: leg,
+                ..rect
+            };
+            parts.push((
+                Part {
+                    r,
+                    y0: 0.0,
+                    y1: h - thick,
+                },
+                PartMat::Leg,
+            ));
+        }
+        parts
+    } else {
+        vec![(bound, PartMat::Body)]
+    };
+    Obstacle {
+        kind: ok,
+        bound,
+        parts,
+        color,
+        color2,
+    }
+}
+
+/// Saturated floor colours of [`Appearance::Unfamiliar`] (none of them in `FLOOR_COLOURS`).
+const UNFAMILIAR_COLOURS: [Rgb; 8] = [
+    [0.15, 0.52, 0.28],
+    [0.12, 0.28, 0.68],
+    [0.62, 0.14, 0.12],
+    [0.82, 0.62, 0.10],
+    [0.10, 0.45, 0.50],
+    [0.45, 0.20, 0.55],
+    [0.07, 0.07, 0.08],
+    [0.88, 0.42, 0.12],
+];
+/// High-contrast pairs for [`FloorKind::Checker`].
+const CHECKER_PAIRS: [(Rgb, Rgb); 4] = [
+    ([0.06, 0.06, 0.07], [0.92, 0.92, 0.90]),
+    ([0.62, 0.12, 0.10], [0.92, 0.88, 0.78]),
+    ([0.10, 0.16, 0.42], [0.88, 0.76, 0.18]),
+    ([0.10, 0.40, 0.22], [0.94, 0.94, 0.92]),
+];
+
+/// A floor of [`Appearance::Unfamiliar`].
+fn unfamiliar_floor(app: &mut Rng) -> FloorLook {
+    let kind = match app.below(4) {
+        0 => FloorKind::Epoxy,
+        1 => FloorKind::Terrazzo,
+        2 => FloorKind::Checker,
+        _ => FloorKind::Studs,
+    };
+    let mut c0 = jpick(app, &UNFAMILIAR_COLOURS, 0.06);
+    let lines: [Rgb; 2] = [[0.95, 0.80, 0.10], [0.95, 0.95, 0.92]];
+    let (c1, line_col) = match kind {
+        FloorKind::Epoxy => (c0, jpick(app, &lines, 0.03)),
+        FloorKind::Terrazzo => (
+            jpick(app, &UNFAMILIAR_COLOURS, 0.05),
+            jpick(app, &[[0.95, 0.95, 0.92], [0.07, 0.07, 0.08]], 0.03),
+        ),
+        FloorKind::Checker => {
+            let (a, b) = CHECKER_PAIRS[app.below(CHECKER_PAIRS.len())];
+            c0 = jitter(app, a, 0.04);
+            (jitter(app, b, 0.04), b)
+        }
+        _ => (scale(c0, 1.3), c0),
+    };
+    FloorLook {
+        kind,
+        c0,
+        c1,
+        line_col,
+        size: match kind {
+            FloorKind::Checker => app.range_f32(0.35, 0.7),
+            FloorKind::Studs => app.range_f32(0.04, 0.07),
+            _ => app.range_f32(0.4, 0.6),
+        },
+        // Epoxy: spacing of the painted lines, metres.
+        len: app.range_f32(1.0, 2.2),
+        line_w: app.range_f32(0.05, 0.1),
+        checker: false,
+        along_x: false,
+        off: (app.range_f32(0.0, 5.0), app.range_f32(0.0, 5.0)),
+        gloss: match kind {
+            FloorKind::Epoxy => app.range_f32(0.6, 1.0),
+            FloorKind::Studs => app.range_f32(0.05, 0.2),
+            _ => app.range_f32(0.3, 0.7),
+        },
+    }
 }
 
 fn make_look(p: &SceneParams, shell: &Shell, app: &mut Rng) -> Look {
@@ -1216,6 +1447,11 @@ fn make_look(p: &SceneParams, shell: &Shell, app: &mut Rng) -> Look {
             FloorKind::Carpet => 0.0,
             _ => app.range_f32(0.0, 0.5),
         },
+    };
+    // Drawn after the standard floor, from a fork: `Standard` scenes keep their bytes.
+    let floor = match p.appearance {
+        Appearance::Standard => floor,
+        Appearance::Unfamiliar => unfamiliar_floor(&mut app.fork(0x0f10_0a11)),
     };
     // Realism: about one scene in three has walls the colour of the floor.
     let wall = if app.f32() < 0.35 {
@@ -1544,12 +1780,24 @@ pub fn ground_truth(params: &SceneParams, points: &[[f32; 2]]) -> Vec<GroundPoin
 /// Renders one scene. Never panics: see [`SceneParams`] for how inputs are clamped.
 pub fn render(params: &SceneParams) -> Scene {
     let c = clamped(params);
-    let (w, h) = (c.w, c.h);
-    let k = Intrinsics::from_hfov(w, h, c.hfov_deg);
+    let k = Intrinsics::from_hfov(c.w, c.h, c.hfov_deg);
     let mut rng = Rng::new(params.seed);
     let world = build_world(params, &c, &k, &mut rng);
     let mut noise_rng = rng.fork(3);
-    let pose = world.pose;
+    render_world(&world, world.pose, &c, k, params, &mut noise_rng)
+}
+
+/// Renders `world` from its camera pose: the body of [`render`], shared with
+/// [`Building::render`].
+fn render_world(
+    world: &World,
+    pose: Pose,
+    c: &Clamped,
+    k: Intrinsics,
+    params: &SceneParams,
+    noise_rng: &mut Rng,
+) -> Scene {
+    let (w, h) = (c.w, c.h);
 
     let n = w * h;
     let mut depth = vec![0f32; n];
@@ -1563,18 +1811,18 @@ pub fn render(params: &SceneParams) -> Scene {
         for u in 0..w {
             let rx = (u as f32 + 0.5 - k.cx_px) / k.fx_px;
             let d = row + pose.right * rx;
-            let (t, surf) = trace(&world, pose.o, d);
+            let (t, surf) = trace(world, pose.o, d);
             let i = v * w + u;
             depth[i] = t;
             free[i] = surf == Surf::Floor;
             obst[i] = matches!(surf, Surf::Obstacle(..));
-            rad[i] = shade(&world, pose.o + d * t, d, t, surf, focal);
+            rad[i] = shade(world, pose.o + d * t, d, t, surf, focal);
         }
     }
 
-    let rgb = expose(&rad, w, h, &world.look, params.sensor_noise, &mut noise_rng);
+    let rgb = expose(&rad, w, h, &world.look, params.sensor_noise, noise_rng);
     let noisy = if params.sensor_noise {
-        noisy_depth(&depth, w, h, world.look.tex, &mut noise_rng)
+        noisy_depth(&depth, w, h, world.look.tex, noise_rng)
     } else {
         depth.clone()
     };
@@ -1588,6 +1836,204 @@ pub fn render(params: &SceneParams) -> Scene {
         camera_height_m: pose.o.y,
         pitch_down_deg: c.pitch.to_degrees(),
         kind: params.kind,
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Buildings: one layout seen from many poses (`crate::drive`).
+
+/// What a piece of furniture in a [`Building`] is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Furniture {
+    /// A cardboard box, solid from the floor to its height.
+    Box,
+    /// A cupboard, solid from the floor to its height (doors on its local +z face).
+    Cupboard,
+    /// A table: a top at its height on four thin legs (the floor between the legs is free).
+    Table,
+    /// A plastic bin, solid from the floor to its height.
+    Bin,
+}
+
+/// A piece of furniture standing on a [`Building`]'s floor, in the world frame of this module
+/// (`x` lateral, `z` along the corridor, metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    /// What it is.
+    pub kind: Furniture,
+    /// Footprint centre, world `x`.
+    pub x: f32,
+    /// Footprint centre, world `z`.
+    pub z: f32,
+    /// Footprint side along its local x axis; clamped to `[0.05, 4]`.
+    pub width: f32,
+    /// Footprint side along its local z axis; clamped to `[0.05, 4]`.
+    pub depth: f32,
+    /// Height; clamped to `[0.05, ceiling − 0.05]`.
+    pub height: f32,
+    /// Rotation about the vertical, radians: the local x axis is `(cos, sin)` in world `(x, z)`.
+    pub yaw: f32,
+}
+
+/// Where a [`Building`]'s camera stands: its foot on the floor (world `x`, `z`) and its yaw
+/// (the optical axis points along `(sin yaw, cos yaw)` in world `(x, z)`; 0 looks along `+z`).
+/// Height and pitch are the building's [`SceneParams`]'.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct View {
+    /// World `x` of the camera's foot, metres.
+    pub x: f32,
+    /// World `z` of the camera's foot, metres.
+    pub z: f32,
+    /// Heading, radians.
+    pub yaw: f32,
+}
+
+/// One fixed layout rendered from any [`View`]: a straight corridor with the given furniture
+/// and one look (floor, walls, doors, lamps) drawn from `params.seed` and
+/// `params.appearance`; every frame is lit the same way (each is auto-exposed, as a camera
+/// does). Frames are what [`render`] gives for a single scene: RGB, noisy and exact depth, the
+/// exact free-space and obstacle masks.
+pub struct Building {
+    world: World,
+    c: Clamped,
+    k: Intrinsics,
+    params: SceneParams,
+    kept: Vec<bool>,
+}
+
+impl Building {
+    /// The corridor `x ∈ [−width/2, width/2]`, `z ∈ [0, length]` (width clamped to `[1, 20]`,
+    /// length to `[2, 200]`, non-finite → 2.4 and 30 m; ceiling 2.5–3 m from the seed; lamps
+    /// every 2.5–4 m, at most 16; doors painted on the walls within the first 20 m), with the
+    /// furniture of `furniture` that fits: a placement with a non-finite value, outside the
+    /// walls or overlapping one kept before it is dropped ([`Building::kept`] says which).
+    /// `params.kind` is ignored; its size, camera, noise, lighting and appearance are used.
+    pub fn corridor(
+        params: &SceneParams,
+        width_m: f32,
+        length_m: f32,
+        furniture: &[Placement],
+    ) -> Building {
+        let params = SceneParams {
+            kind: SceneKind::Corridor,
+            ..params.clone()
+        };
+        let mut c = clamped(&params);
+        let k = Intrinsics::from_hfov(c.w, c.h, c.hfov_deg);
+        let mut rng = Rng::new(params.seed);
+        let mut lay = rng.fork(1);
+        let mut app = rng.fork(2);
+        let ceil = lay.range_f32(2.5, 3.0);
+        c.cam_h = c.cam_h.min(ceil - 0.1);
+        let w = param(width_m, 2.4, 1.0, 20.0);
+        let shell = Shell {
+            x0: -w / 2.0,
+            x1: w / 2.0,
+            z0: 0.0,
+            z1: param(length_m, 30.0, 2.0, 200.0),
+            ceil,
+            open_end: false,
+        };
+        let mut obstacles: Vec<Obstacle> = Vec::new();
+        let mut kept = Vec::with_capacity(furniture.len());
+        for f in furniture {
+            let finite = [f.x, f.z, f.width, f.depth, f.height, f.yaw]
+                .iter()
+                .all(|v| v.is_finite());
+            let (s, co) = if finite { f.yaw.sin_cos() } else { (0.0, 1.0) };
+            let rect = Rect {
+                cx: f.x,
+                cz: f.z,
+                hx: param(f.width, 0.5, 0.05, 4.0) / 2.0,
+                hz: param(f.depth, 0.5, 0.05, 4.0) / 2.0,
+                cos: co,
+                sin: s,
+            };
+            let fits = finite
+                && rect
+                    .corners()
+                    .iter()
+                    .all(|&(x, z)| shell.contains(x, z, 0.005))
+                && obstacles.iter().all(|o| !rect.overlaps(&o.bound.r, 0.02));
+            kept.push(fits);
+            if fits {
+                let kind = match f.kind {
+                    Furniture::Box => ObsKind::Cardboard,
+                    Furniture::Cupboard => ObsKind::Cupboard,
+                    Furniture::Table => ObsKind::Table,
+                    Furniture::Bin => ObsKind::Bin,
+                };
+                let h = param(f.height, 0.5, 0.05, ceil - 0.05);
+                obstacles.push(furnish(kind, rect, h, &mut lay, &mut app));
+            }
+        }
+        let look = make_look(&params, &shell, &mut app);
+        let world = World {
+            shell,
+            pose: Pose::new(0.0, 0.0, c.cam_h, c.pitch, 0.0),
+            obstacles,
+            look,
+        };
+        Building {
+            world,
+            c,
+            k,
+            params,
+            kept,
+        }
+    }
+
+    /// For each placement given to [`Building::corridor`], whether it was kept.
+    pub fn kept(&self) -> &[bool] {
+        &self.kept
+    }
+
+    /// Ceiling height, metres.
+    pub fn ceiling_m(&self) -> f32 {
+        self.world.shell.ceil
+    }
+
+    /// Camera height above the floor actually used (clamped below the ceiling), metres.
+    pub fn camera_height_m(&self) -> f32 {
+        self.c.cam_h
+    }
+
+    /// Intrinsics of every frame.
+    pub fn intrinsics(&self) -> Intrinsics {
+        self.k
+    }
+
+    /// The walls: `[x0, x1, z0, z1]`, metres.
+    pub fn walls(&self) -> [f32; 4] {
+        let s = &self.world.shell;
+        [s.x0, s.x1, s.z0, s.z1]
+    }
+
+    /// The frame seen from `view`; `noise_seed` seeds its sensor noise (the same view and seed
+    /// give the same bytes).
+    pub fn render(&self, view: View, noise_seed: u64) -> Scene {
+        let finite = |v: f32| if v.is_finite() { v } else { 0.0 };
+        let pose = Pose::new(
+            finite(view.x),
+            finite(view.z),
+            self.c.cam_h,
+            self.c.pitch,
+            finite(view.yaw),
+        );
+        let mut rng = Rng::new(noise_seed);
+        render_world(&self.world, pose, &self.c, self.k, &self.params, &mut rng)
+    }
+
+    /// Distance (metres) from the world point `origin` along the direction `dir` (normalised
+    /// here) to the first wall, floor, ceiling or furniture surface, as the camera's rays see
+    /// them: what a laser at `origin` measures. Infinite when `dir` is zero or not finite; a
+    /// ray starting inside a piece of furniture passes through it.
+    pub fn distance(&self, origin: [f32; 3], dir: [f32; 3]) -> f32 {
+        let d = V3::new(dir[0], dir[1], dir[2]);
+        if !(d.x.is_finite() && d.y.is_finite() && d.z.is_finite()) || d.len() < 1e-12 {
+            return f32::INFINITY;
+        }
+        trace(&self.world, V3::new(origin[0], origin[1], origin[2]), d.norm()).0
     }
 }
 
@@ -1989,6 +2435,70 @@ mod tests {
     }
 
     #[test]
+    fn appearance_changes_the_floor_not_the_geometry() {
+        for seed in 0..6 {
+            let p = SceneParams {
+                sensor_noise: false,
+                ..small(seed, SceneKind::Corridor)
+            };
+            let a = render(&p);
+            let b = render(&SceneParams {
+                appearance: Appearance::Unfamiliar,
+                ..p
+            });
+            assert_eq!(a.depth_exact, b.depth_exact);
+            assert_eq!(a.free, b.free);
+            let floor_rgb = |s: &Scene| {
+                let px = s.rgb.as_raw().chunks_exact(3).zip(s.free.as_slice());
+                px.filter(|(_, &f)| f).map(|(c, _)| c.to_vec()).collect::<Vec<_>>()
+            };
+            assert_ne!(floor_rgb(&a), floor_rgb(&b), "seed {seed}");
+            check_geometry(&b);
+        }
+    }
+
+    #[test]
+    fn building_frames_are_exact_and_distances_hit_the_layout() {
+        let p = SceneParams {
+            width: 160,
+            height: 120,
+            seed: 4,
+            appearance: Appearance::Unfamiliar,
+            ..SceneParams::default()
+        };
+        let bx = Placement {
+            kind: Furniture::Box,
+            x: 0.3,
+            z: 4.0,
+            width: 0.6,
+            depth: 0.5,
+            height: 0.8,
+            yaw: 0.0,
+        };
+        let outside = Placement { x: 5.0, ..bx };
+        let overlapping = Placement { x: 0.4, ..bx };
+        let nan = Placement { yaw: f32::NAN, z: 9.0, ..bx };
+        let b = Building::corridor(&p, 2.6, 20.0, &[bx, outside, overlapping, nan]);
+        assert_eq!(b.kept(), &[true, false, false, false]);
+        assert_eq!(b.walls(), [-1.3, 1.3, 0.0, 20.0]);
+        for (i, z) in [1.0f32, 6.0, 12.0].into_iter().enumerate() {
+            let s = b.render(View { x: -0.2, z, yaw: 0.1 * i as f32 }, 1);
+            check_geometry(&s);
+            assert!(s.free.count() > 0);
+            assert_eq!(b.render(View { x: -0.2, z, yaw: 0.1 * i as f32 }, 1), s);
+        }
+        let near = b.render(View { x: 0.3, z: 2.0, yaw: 0.0 }, 1);
+        assert!(near.obstacles.count() > 0, "the box is in view");
+        let close = |a: f32, e: f32| (a - e).abs() < 1e-4;
+        assert!(close(b.distance([0.3, 0.2, 1.0], [0.0, 0.0, 1.0]), 2.75));
+        assert!(close(b.distance([0.3, 1.0, 1.0], [0.0, 0.0, 2.0]), 19.0), "over the box");
+        assert!(close(b.distance([0.0, 0.2, 1.0], [1.0, 0.0, 0.0]), 1.3));
+        assert!(close(b.distance([0.0, 0.2, 1.0], [0.0, -1.0, 0.0]), 0.2));
+        assert_eq!(b.distance([0.0, 0.2, 1.0], [0.0, 0.0, 0.0]), f32::INFINITY);
+        assert_eq!(b.distance([0.0, 0.2, 1.0], [f32::NAN, 0.0, 1.0]), f32::INFINITY);
+    }
+
+    #[test]
     fn intrinsics_match_fov() {
         let s = render(&SceneParams {
             hfov_deg: 75.0,
@@ -2025,7 +2535,7 @@ mod tests {
             let kind = if room { SceneKind::Room } else { SceneKind::Corridor };
             let p = SceneParams { width: w, height: h, seed, kind, camera_height_m: cam_h,
                 pitch_down_deg: pitch, hfov_deg: hfov, max_obstacles: max_obs, sensor_noise: noise,
-                lighting_variation: true };
+                lighting_variation: true, ..SceneParams::default() };
             let s = render(&p);
             prop_assert_eq!(s.rgb.as_raw().len(), w * h * 3);
             prop_assert!(s.depth_exact.as_slice().iter().all(|&z| DepthMap::is_valid(z)));
