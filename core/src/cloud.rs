@@ -153,6 +153,58 @@ pub enum PointSource<'a> {
 /// camera optical frame (metres), `[NaN; 3]` where there is no point. `intrinsics` are the
 /// input image's.
 pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSource<'_>, max_range_m: f32) -> Vec<[f32; 3]> {
+    let mut out = Vec::with_capacity(d.output.0 * d.output.1);
+    each_point(d, intrinsics, source, max_range_m, |p| out.push(p));
+    out
+}
+
+/// [`organized_points`] packed as `PointCloud2` data: x, y, z little-endian `f32` at byte offsets
+/// 0, 4, 8 of each 12-byte point, row-major. Written straight into the message's buffer, so a
+/// 640×480 frame costs one 3.7 MB allocation instead of two and a copy.
+pub fn organized_points_packed(d: &Decimation, intrinsics: &Intrinsics, source: PointSource<'_>, max_range_m: f32) -> PackedPoints {
+    let mut data = Vec::with_capacity(d.output.0 * d.output.1 * PackedPoints::POINT_STEP);
+    let mut dense = true;
+    each_point(d, intrinsics, source, max_range_m, |p| {
+        // A point is all NaN or all finite, so x alone decides.
+        dense &= p[0].is_finite();
+        let mut b = [0u8; 12];
+        b[0..4].copy_from_slice(&p[0].to_le_bytes());
+        b[4..8].copy_from_slice(&p[1].to_le_bytes());
+        b[8..12].copy_from_slice(&p[2].to_le_bytes());
+        data.extend_from_slice(&b);
+    });
+    PackedPoints { data, dense }
+}
+
+/// An organized cloud in `PointCloud2`'s x, y, z float32 layout.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PackedPoints {
+    /// [`PackedPoints::POINT_STEP`] bytes a point, row-major.
+    pub data: Vec<u8>,
+    /// Every point is finite (`PointCloud2::is_dense`).
+    pub dense: bool,
+}
+
+impl PackedPoints {
+    /// Bytes per point: three little-endian `f32`.
+    pub const POINT_STEP: usize = 12;
+
+    /// All-NaN points (no ground to put them on), `n` of them.
+    pub fn nan(n: usize) -> Self {
+        let nan = f32::NAN.to_le_bytes();
+        Self { data: nan.iter().copied().cycle().take(n * Self::POINT_STEP).collect(), dense: n == 0 }
+    }
+
+    /// Point `i` as `[x, y, z]`, `None` past the end.
+    pub fn get(&self, i: usize) -> Option<[f32; 3]> {
+        let b = self.data.get(i * Self::POINT_STEP..(i + 1) * Self::POINT_STEP)?;
+        let f = |o: usize| f32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
+        Some([f(0), f(4), f(8)])
+    }
+}
+
+/// The points of [`organized_points`], in order, to `emit`.
+fn each_point(d: &Decimation, intrinsics: &Intrinsics, source: PointSource<'_>, max_range_m: f32, mut emit: impl FnMut([f32; 3])) {
     let (w, h) = d.input;
     let (ow, oh) = d.output;
     let nan = [f32::NAN; 3];
@@ -161,7 +213,6 @@ pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSo
         let r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
         if r2.is_finite() && r2 <= max2 { p } else { nan }
     };
-    let mut out = Vec::with_capacity(ow * oh);
     let (depth, metres_per_unit, floor, on_floor) = match source {
         PointSource::Depth { depth, metres_per_unit } => (Some(depth), metres_per_unit, None, None),
         PointSource::Floor(plane) => (None, 1.0, Some(plane), None),
@@ -205,10 +256,9 @@ pub fn organized_points(d: &Decimation, intrinsics: &Intrinsics, source: PointSo
                     DepthMap::is_valid(r[cols[i]]).then(|| within([rx[i] * z, ry * z, z])).filter(|_| DepthMap::is_valid(z))
                 })
             };
-            out.push(p.unwrap_or(nan));
+            emit(p.unwrap_or(nan));
         }
     }
-    out
 }
 
 /// The factor `DepthMap::normalised` applies (relative depth: its valid median to
@@ -304,6 +354,27 @@ mod tests {
             }
         }
         assert!(on > 500 && nan > 0, "{on} on the floor, {nan} NaN");
+    }
+
+    /// The packed cloud holds the same points, little-endian, and knows when all are finite.
+    #[test]
+    fn packed_points_equal_the_points() {
+        let s = render(&SceneParams { width: 80, height: 60, seed: 5, sensor_noise: true, ..SceneParams::default() });
+        let d = Decimation::exact(80, 60, 2).unwrap();
+        let src = PointSource::Depth { depth: &s.depth, metres_per_unit: 1.0 };
+        let pts = organized_points(&d, &s.intrinsics, src, 5.0);
+        let packed = organized_points_packed(&d, &s.intrinsics, src, 5.0);
+        assert_eq!(packed.data.len(), pts.len() * PackedPoints::POINT_STEP);
+        assert!(pts.iter().any(|p| p[0].is_nan()) && !packed.dense);
+        for (i, p) in pts.iter().enumerate() {
+            let q = packed.get(i).unwrap();
+            assert!((0..3).all(|c| p[c].to_bits() == q[c].to_bits()), "{i}: {p:?} vs {q:?}");
+        }
+        assert_eq!(packed.get(pts.len()), None);
+        let near = organized_points_packed(&d, &s.intrinsics, PointSource::Depth { depth: &s.depth_exact, metres_per_unit: 1.0 }, 1e6);
+        assert!(near.dense);
+        let nan = PackedPoints::nan(3);
+        assert!(nan.data.len() == 36 && !nan.dense && nan.get(2).unwrap().iter().all(|v| v.is_nan()));
     }
 
     #[test]

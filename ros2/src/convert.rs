@@ -3,6 +3,7 @@
 
 use std::io::Cursor;
 
+use freespace_core::cloud::PackedPoints;
 use freespace_core::grid::GroundGrid;
 use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
 use serde_bytes::ByteBuf;
@@ -199,7 +200,17 @@ pub fn mask_msg(header: &Header, mask: &Mask) -> Image {
 
 /// The probability image: round(255 · P(free)).
 pub fn probability_msg(header: &Header, width: usize, height: usize, p_free: &[f32]) -> Image {
-    mono8(header, width, height, p_free.iter().map(|&p| (p.clamp(0.0, 1.0) * 255.0).round() as u8).collect())
+    mono8(header, width, height, p_free.iter().map(|&p| unit_to_u8(p)).collect())
+}
+
+/// `round(255 · clamp(x, 0, 1))` as a byte (NaN → 0), exactly as `f32::round` rounds (half away
+/// from zero) but without a libm call per pixel.
+#[inline]
+pub fn unit_to_u8(x: f32) -> u8 {
+    let y = x.clamp(0.0, 1.0) * 255.0;
+    let t = y as u32; // truncates; NaN → 0
+    // `y - t` is exact for 0 ≤ y < 256, so the half-way test is too.
+    (t + (y - t as f32 >= 0.5) as u32) as u8
 }
 
 /// The photo with free space tinted green (rgb8).
@@ -254,16 +265,9 @@ fn grid_with_origin(header: &Header, grid: &GroundGrid, o: [f64; 3], q: [f64; 4]
 /// An organized `PointCloud2` of `width × height` points (row-major `[x, y, z]`, metres): float32
 /// x, y, z at offsets 0, 4, 8 (little-endian), `point_step` 12, `is_dense` false when a point is
 /// NaN.
-pub fn cloud_msg(header: &Header, width: usize, height: usize, points: &[[f32; 3]]) -> PointCloud2 {
-    let mut data = vec![0u8; points.len() * 12];
-    let mut dense = true;
-    for (out, p) in data.chunks_exact_mut(12).zip(points) {
-        // A point is all NaN or all finite (organized_points), so x alone decides.
-        dense &= p[0].is_finite();
-        out[0..4].copy_from_slice(&p[0].to_le_bytes());
-        out[4..8].copy_from_slice(&p[1].to_le_bytes());
-        out[8..12].copy_from_slice(&p[2].to_le_bytes());
-    }
+pub fn cloud_msg(header: &Header, width: usize, height: usize, points: PackedPoints) -> PointCloud2 {
+    let dense = points.dense;
+    let data = points.data;
     let field = |name: &str, offset: u32| PointField { name: name.into(), offset, datatype: PointField::FLOAT32, count: 1 };
     PointCloud2 {
         header: header.clone(),
@@ -271,8 +275,8 @@ pub fn cloud_msg(header: &Header, width: usize, height: usize, points: &[[f32; 3
         width: width as u32,
         fields: vec![field("x", 0), field("y", 4), field("z", 8)],
         is_bigendian: false,
-        point_step: 12,
-        row_step: 12 * width as u32,
+        point_step: PackedPoints::POINT_STEP as u32,
+        row_step: (PackedPoints::POINT_STEP * width) as u32,
         data: ByteBuf::from(data),
         is_dense: dense,
     }
@@ -312,6 +316,27 @@ pub fn camera_info_is_usable(info: &CameraInfo) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The fast rounding equals `f32::round` on every 101st float of [0, 1], the exact halves,
+    /// and out-of-range and non-finite values.
+    #[test]
+    fn unit_to_u8_rounds_as_f32_round() {
+        let slow = |x: f32| (x.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let (lo, hi) = (0f32.to_bits(), 1f32.to_bits());
+        for b in (lo..=hi).step_by(101).chain([hi]) {
+            let x = f32::from_bits(b);
+            assert_eq!(unit_to_u8(x), slow(x), "{x:e}");
+        }
+        for k in 0..255 {
+            let half = (k as f32 + 0.5) / 255.0;
+            for x in [half, f32::from_bits(half.to_bits() - 1), f32::from_bits(half.to_bits() + 1)] {
+                assert_eq!(unit_to_u8(x), slow(x), "{x:e}");
+            }
+        }
+        for x in [-1.0, 2.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -0.0] {
+            assert_eq!(unit_to_u8(x), slow(x), "{x}");
+        }
+    }
 
     fn img(w: u32, h: u32, enc: &str, step: u32, data: Vec<u8>) -> Image {
         Image { header: Header::default(), height: h, width: w, encoding: enc.into(), is_bigendian: 0, step, data: ByteBuf::from(data) }

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context as _, Result};
-use freespace_core::cloud::{floor_scale, organized_points, CloudError, Decimation, PointSource};
+use freespace_core::cloud::{floor_scale, organized_points_packed, CloudError, Decimation, PackedPoints, PointSource};
 use freespace_core::geometry::Plane;
 use freespace_core::grid::{project_mask, GroundFrame, GroundGrid, PlaneSource};
 use freespace_core::image::{DepthMap, DepthScale, Intrinsics, Mask, RgbImage};
@@ -300,7 +300,7 @@ pub fn decimation(p: &Params, width: usize, height: usize) -> (Decimation, Optio
 /// `~/points`: the organized cloud (camera optical frame, metres) at `d`'s output size: sensor
 /// depth where given; else the labeller's depth at its known scale, with the free pixels of
 /// relative (monocular) depth on the frame's floor; else the floor of the frame's ground.
-pub fn points(p: &Params, d: &Decimation, mask: &Mask, sensor_depth: Option<&DepthMap>, labelled: Option<&Labelled>, g: &FrameGround) -> Vec<[f32; 3]> {
+pub fn points(p: &Params, d: &Decimation, mask: &Mask, sensor_depth: Option<&DepthMap>, labelled: Option<&Labelled>, g: &FrameGround) -> PackedPoints {
     let floor = Plane { normal: g.frame.z, d: g.frame.camera_height_m };
     let source = match (sensor_depth, labelled.and_then(|l| l.depth.as_ref()), g.metres_per_unit) {
         (Some(s), _, _) => PointSource::Depth { depth: s, metres_per_unit: 1.0 },
@@ -308,7 +308,7 @@ pub fn points(p: &Params, d: &Decimation, mask: &Mask, sensor_depth: Option<&Dep
         (None, Some(l), Some(k)) => PointSource::Depth { depth: l, metres_per_unit: k },
         _ => PointSource::Floor(&floor),
     };
-    organized_points(d, &g.intrinsics, source, p.max_range)
+    organized_points_packed(d, &g.intrinsics, source, p.max_range)
 }
 
 /// `~/confidence` values: 255 · the confidence in each pixel's own class (P(free) on a free
@@ -318,10 +318,7 @@ pub fn confidence(mask: &[bool], p_free: Option<&[f32]>) -> Vec<u8> {
         Some(p) if p.len() == mask.len() => mask
             .iter()
             .zip(p)
-            .map(|(&m, &q)| {
-                let c = if m { q } else { 1.0 - q };
-                (c.clamp(0.0, 1.0) * 255.0).round() as u8
-            })
+            .map(|(&m, &q)| convert::unit_to_u8(if m { q } else { 1.0 - q }))
             .collect(),
         _ => vec![255; mask.len()],
     }
@@ -339,7 +336,7 @@ pub struct LayerInputs {
 }
 
 /// Builds [`LayerInputs`]: `d` picks the same pixels for all three.
-pub fn layer_inputs(header: &Header, d: &Decimation, mask: &Mask, score: Option<&[f32]>, points: Option<&[[f32; 3]]>) -> LayerInputs {
+pub fn layer_inputs(header: &Header, d: &Decimation, mask: &Mask, score: Option<&[f32]>, points: Option<PackedPoints>) -> LayerInputs {
     let (ow, oh) = d.output;
     let sampled;
     let m: &[bool] = if d.factor == 1 {
@@ -469,14 +466,22 @@ pub fn frame_outputs(
     let t0 = Instant::now();
     let pts = match (p.points, &ground) {
         (true, Some(g)) => Some(points(p, &dec, mask, sensor_depth, labelled, g)),
-        (true, None) => Some(vec![[f32::NAN; 3]; dec.output.0 * dec.output.1]),
+        (true, None) => Some(PackedPoints::nan(dec.output.0 * dec.output.1)),
         _ => None,
     };
-    let layer = layer_inputs(header, &dec, mask, l.score.as_deref(), pts.as_deref());
-    let prob: Option<Vec<f32>> = l.probability.as_deref().filter(|q| q.len() == mask.as_slice().len()).map(|q| if dec.factor == 1 { q.to_vec() } else { dec.sample(q) });
+    let layer = layer_inputs(header, &dec, mask, l.score.as_deref(), pts);
+    let prob = l.probability.as_deref().filter(|q| q.len() == mask.as_slice().len());
+    let sampled;
+    let prob = match prob {
+        Some(q) if dec.factor > 1 => {
+            sampled = dec.sample(q);
+            Some(sampled.as_slice())
+        }
+        q => q,
+    };
     let (ow, oh) = dec.output;
     let probability = match prob {
-        Some(q) => convert::probability_msg(header, ow, oh, &q),
+        Some(q) => convert::probability_msg(header, ow, oh, q),
         None => convert::mono8(header, ow, oh, layer.mask.data.iter().map(|&f| if f == 1 { 255 } else { 0 }).collect()),
     };
     stages.push(("points", t0.elapsed().as_secs_f64() * 1e3));
