@@ -28,6 +28,7 @@ pub mod error;
 pub mod mcap_out;
 pub mod mcap_src;
 pub mod msgs;
+pub mod online;
 pub mod output;
 pub mod ros1cdr;
 pub mod rules;

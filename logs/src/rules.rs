@@ -155,6 +155,36 @@ impl PositivesConfig {
     fn ns(s: f64) -> i64 {
         (s * 1e9).round() as i64
     }
+
+    /// The wheel speeds (m/s) of a `nav_msgs/Odometry` twist: one virtual wheel at
+    /// `linear_x`, or with `track_width` the two wheels of a differential drive.
+    pub fn odometry_speeds(&self, linear_x: f64, angular_z: f64) -> Vec<f64> {
+        match self.track_width {
+            None => vec![linear_x],
+            Some(b) => vec![linear_x - angular_z * b / 2.0, linear_x + angular_z * b / 2.0],
+        }
+    }
+
+    /// The wheel speeds (m/s) of a `sensor_msgs/JointState`: velocities (rad/s) × the wheel
+    /// radius, of every joint with a velocity or of `wheel_joints`; the error says what is missing.
+    pub fn joint_speeds(&self, names: &[String], velocities: &[f64]) -> Result<Vec<f64>, String> {
+        let r = self.wheel_radius.unwrap_or(1.0);
+        let speeds: Vec<f64> = if self.wheel_joints.is_empty() {
+            velocities.iter().map(|v| v * r).collect()
+        } else {
+            let mut out = Vec::with_capacity(self.wheel_joints.len());
+            for j in &self.wheel_joints {
+                let i = names.iter().position(|n| n == j).ok_or_else(|| format!("wheel joint {j:?} not in message (joints: {names:?})"))?;
+                let v = velocities.get(i).ok_or_else(|| format!("joint {j:?} has no velocity ({} velocities)", velocities.len()))?;
+                out.push(v * r);
+            }
+            out
+        };
+        if speeds.is_empty() {
+            return Err("JointState carries no velocities".into());
+        }
+        Ok(speeds)
+    }
 }
 
 /// Parses a sector `FROM:TO` in degrees, e.g. `-30:30`.

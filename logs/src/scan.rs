@@ -383,40 +383,11 @@ impl FileScan<'_> {
         match kind {
             MsgKind::JointState => {
                 let js = msgs::joint_state(data, enc)?;
-                let r = self.cfg.wheel_radius.unwrap_or(1.0);
-                let speeds = if self.cfg.wheel_joints.is_empty() {
-                    js.velocity.iter().map(|v| v * r).collect()
-                } else {
-                    let mut out = Vec::with_capacity(self.cfg.wheel_joints.len());
-                    for j in &self.cfg.wheel_joints {
-                        let i = js.name.iter().position(|n| n == j).ok_or_else(|| {
-                            format!("wheel joint {j:?} not in message (joints: {:?})", js.name)
-                        })?;
-                        let v = js.velocity.get(i).ok_or_else(|| {
-                            format!(
-                                "joint {j:?} has no velocity ({} velocities)",
-                                js.velocity.len()
-                            )
-                        })?;
-                        out.push(v * r);
-                    }
-                    out
-                };
-                if speeds.is_empty() {
-                    return Err("JointState carries no velocities".into());
-                }
-                Ok((js.stamp, speeds))
+                Ok((js.stamp, self.cfg.joint_speeds(&js.name, &js.velocity)?))
             }
             MsgKind::Odometry => {
                 let o = msgs::odometry(data, enc)?;
-                let speeds = match self.cfg.track_width {
-                    None => vec![o.linear_x],
-                    Some(b) => vec![
-                        o.linear_x - o.angular_z * b / 2.0,
-                        o.linear_x + o.angular_z * b / 2.0,
-                    ],
-                };
-                Ok((o.stamp, speeds))
+                Ok((o.stamp, self.cfg.odometry_speeds(o.linear_x, o.angular_z)))
             }
             _ => Err("not a wheel message type".into()),
         }
