@@ -7,6 +7,7 @@ pub mod appearance;
 pub mod cloud;
 pub mod cluster;
 pub mod dasp;
+pub mod drive;
 pub mod geometry;
 pub mod grid;
 pub mod image;
