@@ -89,6 +89,56 @@ pub struct Sample {
     pub height: usize,
 }
 
+impl Sample {
+    /// A sample from an in-memory frame and a teacher's decision: `rgb` row-major RGB bytes,
+    /// `free` one flag per pixel, and optionally the teacher's per-pixel `confidence` in
+    /// `[0, 1]` (0 = a guess, 1 = sure). A pixel's target probability is `0.5 ± confidence / 2`
+    /// on the teacher's side, so its loss weight, the certainty `|2p − 1|`, is that confidence;
+    /// without one every pixel is a hard target. Sizes that do not match are an error.
+    pub fn from_teacher(
+        stem: &str,
+        rgb: Vec<u8>,
+        width: usize,
+        height: usize,
+        free: &[bool],
+        confidence: Option<&[f32]>,
+    ) -> Result<Sample, TrainError> {
+        let n = width * height;
+        if n == 0 || rgb.len() != 3 * n || free.len() != n || confidence.is_some_and(|c| c.len() != n) {
+            return Err(TrainError::Data(format!(
+                "{stem}: a {width}×{height} frame needs {} RGB bytes and {n} mask (and confidence) values; got {}, {} and {}",
+                3 * n,
+                rgb.len(),
+                free.len(),
+                confidence.map_or(n, <[f32]>::len)
+            )));
+        }
+        let target = free
+            .iter()
+            .enumerate()
+            .map(|(i, &f)| {
+                let c = confidence.map_or(1.0, |c| {
+                    let v = c[i];
+                    if v.is_finite() {
+                        v.clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    }
+                });
+                let p = if f { 0.5 + c / 2.0 } else { 0.5 - c / 2.0 };
+                (p * FREE as f32).round() as u8
+            })
+            .collect();
+        Ok(Sample {
+            stem: stem.to_string(),
+            rgb,
+            target,
+            width,
+            height,
+        })
+    }
+}
+
 fn is_photo(p: &Path) -> bool {
     matches!(
         p.extension()
@@ -340,6 +390,25 @@ pub fn view(s: &Sample, size: usize, aug: Augment, fit: Fit, rng: &mut Rng) -> (
 /// The unaugmented view, mirrored left to right.
 pub fn view_flipped(s: &Sample, size: usize, fit: Fit) -> (Vec<f32>, Vec<u8>) {
     render(s, size, Augment::NONE, fit, &mut Rng::new(0), Some(true))
+}
+
+/// The `views` cached training views of a sample (at least one), in the order every cached
+/// arch uses: view 0 plain, view 1 mirrored, the rest scale-crop + colour jitter + random flip
+/// (drawn from `rng`).
+pub fn training_views(
+    s: &Sample,
+    size: usize,
+    views: usize,
+    fit: Fit,
+    rng: &mut Rng,
+) -> Vec<(Vec<f32>, Vec<u8>)> {
+    (0..views.max(1))
+        .map(|v| match v {
+            0 => view(s, size, Augment::NONE, fit, rng),
+            1 => view_flipped(s, size, fit),
+            _ => view(s, size, Augment::TRAIN, fit, rng),
+        })
+        .collect()
 }
 
 fn render(

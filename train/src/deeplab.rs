@@ -33,10 +33,9 @@
 //! convolutions have symmetric padding 1, so `(S − 1)` divisible by 8 keeps every
 //! `align_corners` resize exact (`S → (S−1)/2+1 → … → (S−1)/8+1`).
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 
-use crate::params::{Init, Params};
-use crate::rng::Rng;
+use crate::params::Params;
 use crate::TrainError;
 
 /// One inverted-residual block: `(input channels, expanded channels (= input when there is
@@ -70,73 +69,30 @@ pub const LOW_LEVEL_BLOCK: usize = 2;
 /// ADE20K classes of the graph's 151 (0 = other).
 pub const NUM_CLASSES: usize = 151;
 
-/// One convolution of the network: name (without `.weight`/`.bias`), output channels, input
-/// channels per group, kernel, stride, dilation, groups.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConvSpec {
-    /// Parameter name prefix, e.g. `backbone.block3.dw`.
-    pub name: String,
-    /// Output channels.
-    pub cout: usize,
-    /// Input channels per group.
-    pub cin: usize,
-    /// Kernel size (1 or 3).
-    pub k: usize,
-    /// Stride.
-    pub stride: usize,
-    /// Dilation (the padding is `dilation · (k − 1) / 2`).
-    pub dilation: usize,
-    /// Groups (`cout` for depth-wise).
-    pub groups: usize,
-}
-
-impl ConvSpec {
-    fn new(
-        name: String,
-        cout: usize,
-        cin: usize,
-        k: usize,
-        stride: usize,
-        dilation: usize,
-        groups: usize,
-    ) -> Self {
-        Self {
-            name,
-            cout,
-            cin,
-            k,
-            stride,
-            dilation,
-            groups,
-        }
-    }
-    /// The weight's shape `[cout, cin, k, k]`.
-    pub fn weight_shape(&self) -> Vec<usize> {
-        vec![self.cout, self.cin, self.k, self.k]
-    }
-}
+pub use crate::net::ConvSpec;
+use crate::net::{conv_param_shapes, conv_weights, load_named};
 
 /// Every convolution in network order (backbone, ASPP, decoder, classifier).
 pub fn convs() -> Vec<ConvSpec> {
-    let mut v = vec![ConvSpec::new("backbone.conv0".into(), 32, 3, 3, 2, 1, 1)];
+    let mut v = vec![ConvSpec::dilated("backbone.conv0".into(), 32, 3, 3, 2, 1, 1)];
     for (i, &(cin, e, cout, s, d)) in BLOCKS.iter().enumerate() {
         let b = format!("backbone.block{i}");
         if e != cin {
-            v.push(ConvSpec::new(format!("{b}.expand"), e, cin, 1, 1, 1, 1));
+            v.push(ConvSpec::dilated(format!("{b}.expand"), e, cin, 1, 1, 1, 1));
         }
-        v.push(ConvSpec::new(format!("{b}.dw"), e, 1, 3, s, d, e));
-        v.push(ConvSpec::new(format!("{b}.project"), cout, e, 1, 1, 1, 1));
+        v.push(ConvSpec::dilated(format!("{b}.dw"), e, 1, 3, s, d, e));
+        v.push(ConvSpec::dilated(format!("{b}.project"), cout, e, 1, 1, 1, 1));
     }
     let low = BLOCKS[LOW_LEVEL_BLOCK].1;
-    v.push(ConvSpec::new("aspp.conv".into(), 256, 320, 1, 1, 1, 1));
-    v.push(ConvSpec::new("aspp.pool".into(), 256, 320, 1, 1, 1, 1));
-    v.push(ConvSpec::new("aspp.project".into(), 256, 512, 1, 1, 1, 1));
-    v.push(ConvSpec::new("decoder.low".into(), 48, low, 1, 1, 1, 1));
-    v.push(ConvSpec::new("decoder.dw0".into(), 304, 1, 3, 1, 1, 304));
-    v.push(ConvSpec::new("decoder.pw0".into(), 256, 304, 1, 1, 1, 1));
-    v.push(ConvSpec::new("decoder.dw1".into(), 256, 1, 3, 1, 1, 256));
-    v.push(ConvSpec::new("decoder.pw1".into(), 256, 256, 1, 1, 1, 1));
-    v.push(ConvSpec::new(
+    v.push(ConvSpec::dilated("aspp.conv".into(), 256, 320, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated("aspp.pool".into(), 256, 320, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated("aspp.project".into(), 256, 512, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated("decoder.low".into(), 48, low, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated("decoder.dw0".into(), 304, 1, 3, 1, 1, 304));
+    v.push(ConvSpec::dilated("decoder.pw0".into(), 256, 304, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated("decoder.dw1".into(), 256, 1, 3, 1, 1, 256));
+    v.push(ConvSpec::dilated("decoder.pw1".into(), 256, 256, 1, 1, 1, 1));
+    v.push(ConvSpec::dilated(
         "classifier".into(),
         NUM_CLASSES,
         256,
@@ -215,46 +171,14 @@ impl DeeplabConfig {
     /// as [`Self::trains`] says; [`Self::load`] then overwrites them with real weights.
     pub fn init(&self, seed: u64) -> Result<Params, TrainError> {
         self.validate()?;
-        let mut rng = Rng::new(seed);
-        let mut p = Params::new();
-        for c in convs() {
-            let t = self.trains(&c.name);
-            let fan_out = c.cout / c.groups * c.k * c.k;
-            p.add(
-                &format!("{}.weight", c.name),
-                &c.weight_shape(),
-                Init::KaimingFanOut(fan_out.max(1)),
-                &mut rng,
-                t,
-            )?;
-            p.add(
-                &format!("{}.bias", c.name),
-                &[c.cout],
-                Init::Zeros,
-                &mut rng,
-                t,
-            )?;
-        }
-        Ok(p)
+        crate::segformer::init_params(&conv_param_shapes(&convs(), &|n| self.trains(n)), seed)
     }
 
     /// Parameters from named tensors (e.g. `freespace_onnx::deeplab::read_weights`): every
     /// weight and bias must be there with its shape.
     pub fn load(&self, tensors: &[(String, Vec<usize>, Vec<f32>)]) -> Result<Params, TrainError> {
         let p = self.init(0)?;
-        for (n, v) in p.iter() {
-            let (_, s, d) = tensors
-                .iter()
-                .find(|(k, _, _)| k == n)
-                .ok_or_else(|| TrainError::MissingParam(n.clone()))?;
-            if s.as_slice() != v.dims() {
-                return Err(TrainError::Checkpoint(format!(
-                    "{n}: shape {s:?}, the network needs {:?}",
-                    v.dims()
-                )));
-            }
-            v.set(&Tensor::from_vec(d.clone(), s.as_slice(), &Device::Cpu)?)?;
-        }
+        load_named(&p, tensors, &|_| true)?;
         Ok(p)
     }
 }
@@ -272,16 +196,6 @@ pub fn check_size(size: usize) -> Result<(), TrainError> {
 /// The logit grid of an input of `size`: `(size − 1) / 4 + 1` (129 for 513).
 pub fn logit_size(size: usize) -> usize {
     (size - 1) / 4 + 1
-}
-
-fn weights(p: &Params, name: &str, trained: bool) -> Result<(Tensor, Tensor), TrainError> {
-    let w = p.get(&format!("{name}.weight"))?;
-    let b = p.get(&format!("{name}.bias"))?;
-    Ok(if trained {
-        (w.clone(), b.clone())
-    } else {
-        (w.detach(), b.detach())
-    })
 }
 
 /// Every `s`-th element of dimension `dim` starting at 0, `n` of them (differentiable: a
@@ -601,7 +515,7 @@ pub fn conv_full(
 }
 
 fn conv(x: &Tensor, c: &ConvSpec, p: &Params, trained: bool) -> Result<Tensor, TrainError> {
-    let (w, b) = weights(p, &c.name, trained)?;
+    let (w, b) = conv_weights(p, &c.name, trained)?;
     Ok(if c.k == 1 {
         crate::ops::conv1x1(x, &w, Some(&b))?
     } else if c.groups == 1 {
@@ -794,69 +708,26 @@ pub fn symmetric(chw: &mut [f32]) {
 /// DeepLab on photos: the [`Task`](crate::trainer::Task) for `--arch deeplabv3-ade`. Views are
 /// letterboxed ([`Fit::Letterbox`](crate::data::Fit): the photo at the top left, long side =
 /// `size`, grey padding whose pixels the loss and the validation IoU skip), as the exported
-/// manifest feeds the model.
-pub struct DeeplabTask<'a> {
-    /// Class grouping and freezing.
-    pub cfg: &'a DeeplabConfig,
-    /// Training samples.
-    pub train: &'a [crate::data::Sample],
-    /// Validation samples.
-    pub val: &'a [crate::data::Sample],
-    /// Square input size (`8k + 1`).
-    pub size: usize,
-    /// Augmentation for training.
-    pub aug: crate::data::Augment,
-}
+/// manifest feeds the model; the size is `8k + 1`.
+pub type DeeplabTask<'a> = crate::trainer::PhotoTask<'a, &'a DeeplabConfig>;
 
-impl DeeplabTask<'_> {
-    /// Batch input `[B, 3, S, S]` in `[-1, 1]` and target bytes.
-    pub fn input(
-        &self,
-        items: &[&crate::data::Sample],
-        aug: crate::data::Augment,
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Vec<u8>), TrainError> {
-        crate::trainer::view_batch(items, self.size, aug, crate::data::Fit::Letterbox, rng, &symmetric)
+impl crate::trainer::PhotoNet for &DeeplabConfig {
+    /// `[-1, 1]` ([`symmetric`]).
+    fn normalise(&self, chw: &mut [f32]) {
+        symmetric(chw)
     }
-}
-
-impl crate::trainer::Task for DeeplabTask<'_> {
-    fn train_len(&self) -> usize {
-        self.train.len()
-    }
-    fn val_len(&self) -> usize {
-        self.val.len()
-    }
-    fn train_batch(
-        &self,
-        p: &Params,
-        idx: &[usize],
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
-        let items: Vec<&crate::data::Sample> =
-            idx.iter().filter_map(|&i| self.train.get(i)).collect();
-        let (x, m) = self.input(&items, self.aug, rng)?;
-        Ok((forward(self.cfg, p, &x)?, m, self.size))
-    }
-    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
-        let s = self
-            .val
-            .get(i)
-            .ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
-        let (x, m) = self.input(&[s], crate::data::Augment::NONE, &mut Rng::new(0))?;
-        let logits = forward(self.cfg, p, &x)?;
-        Ok((
-            crate::trainer::predict_mask(&logits, self.size, self.size, 1)?,
-            m,
-        ))
+    fn forward(&self, p: &Params, x: &Tensor, _mode: crate::segformer::Mode) -> Result<Tensor, TrainError> {
+        forward(self, p, x)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::data::{Augment, Sample};
-    use crate::trainer::{train, TrainConfig};
+    use crate::rng::Rng;
+    use candle_core::Device;
+    use crate::data::Augment;
+    use crate::trainer::{testing, train, TrainConfig};
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
         (a - b)
@@ -1035,105 +906,32 @@ mod tests {
         assert!(p.count_trainable() < p.iter().map(|(_, v)| v.elem_count()).sum::<usize>());
     }
 
-    fn toy(n: usize) -> Vec<Sample> {
-        (0..n)
-            .map(|k| {
-                let (w, h) = (40, 30);
-                let rgb = (0..w * h)
-                    .flat_map(|i| {
-                        let v = if i / w >= h / 2 {
-                            220
-                        } else {
-                            30 + (k * 9 % 40) as u8
-                        };
-                        [v, v / 2 + 20, v]
-                    })
-                    .collect();
-                let mask = (0..w * h)
-                    .map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 })
-                    .collect();
-                Sample {
-                    stem: format!("s{k}"),
-                    rgb,
-                    target: mask,
-                    width: w,
-                    height: h,
-                }
-            })
-            .collect()
-    }
-
     #[test]
     fn tiny_deeplab_finetune_learns_and_resumes_deterministically() {
         let mut cfg = DeeplabConfig::new(vec![1, 5]);
         cfg.train_from_block = 14;
-        let data = toy(4);
+        let data = testing::toy(4);
         let task = DeeplabTask {
-            cfg: &cfg,
+            net: &cfg,
             train: &data,
             val: &data[..2],
             size: 33,
             aug: Augment::TRAIN,
+            fit: crate::data::Fit::Letterbox,
         };
         let dir = tempfile::tempdir().unwrap();
-        let tc = TrainConfig {
-            epochs: 4,
-            batch: 2,
-            lr: 0.02,
-            weight_decay: 5e-4,
-            momentum: 0.9,
-            seed: 5,
-            patience: 0,
-            checkpoint_dir: dir.path().join("a"),
-            arch: "deeplabv3-ade".into(),
-            stop_after: None,
-            min_certainty: 0.0,
-        };
+        let tc = testing::schedule(&dir.path().join("a"), "deeplabv3-ade", 4, 2, 0.02, 5);
         // Generated weights (Kaiming), a 33² input.
-        let p = cfg.init(3).unwrap();
-        let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
-        assert!(s.epochs[3].loss < s.epochs[0].loss, "{:?}", s.epochs);
-        let frozen = p
-            .get("backbone.block2.dw.weight")
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let fresh = cfg.init(3).unwrap();
-        let orig = fresh
-            .get("backbone.block2.dw.weight")
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert_eq!(frozen, orig, "a frozen block moved");
-        // Two epochs, then resume to four: the same weights as four in one go.
-        let tc2 = TrainConfig {
-            stop_after: Some(2),
-            checkpoint_dir: dir.path().join("b"),
-            ..tc.clone()
+        let mut run = |tc: &TrainConfig, resume: bool, seed: u64| {
+            let p = cfg.init(seed).unwrap();
+            let s = train(&task, &p, tc, resume, &mut |_| {}).unwrap();
+            (p, s)
         };
-        let q = cfg.init(3).unwrap();
-        train(&task, &q, &tc2, false, &mut |_| {}).unwrap();
-        let q2 = cfg.init(99).unwrap();
-        let tc3 = TrainConfig {
-            stop_after: None,
-            ..tc2
-        };
-        let r = train(&task, &q2, &tc3, true, &mut |_| {}).unwrap();
-        assert_eq!(r.epochs.len(), 2);
-        for ((n, _, x), (_, _, y)) in p.to_host().unwrap().iter().zip(&q2.to_host().unwrap()) {
-            assert_eq!(x, y, "{n}");
-        }
+        let (p, s) = testing::straight_equals_resumed(&tc, &mut run);
+        let host = |q: &Params| q.get("backbone.block2.dw.weight").unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(host(&p), host(&cfg.init(3).unwrap()), "a frozen block moved");
         // Same seed, same losses.
-        let again = cfg.init(3).unwrap();
-        let tc4 = TrainConfig {
-            checkpoint_dir: dir.path().join("c"),
-            ..tc
-        };
-        let s2 = train(&task, &again, &tc4, false, &mut |_| {}).unwrap();
+        let (_, s2) = run(&TrainConfig { checkpoint_dir: dir.path().join("c"), ..tc }, false, 3);
         for (a, b) in s.epochs.iter().zip(&s2.epochs) {
             assert_eq!(a.loss, b.loss);
         }

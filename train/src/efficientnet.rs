@@ -29,10 +29,10 @@ use candle_core::{Device, Tensor};
 
 use crate::data::{self, Augment, Fit, Sample};
 use crate::deeplab::{depthwise, depthwise_padded, relu6};
-use crate::params::{Init, Params};
+use crate::params::Params;
 use crate::rng::Rng;
 use crate::segformer::{decoder, decoder_param_shapes, init_params, Mode};
-use crate::trainer::{predict_mask, Task};
+use crate::trainer::CachedViews;
 use crate::TrainError;
 
 /// One MBConv block: `(input channels, output channels, depth-wise kernel, stride, expansion)`.
@@ -73,52 +73,20 @@ pub const MULTIPLE: usize = 32;
 /// the maps are largest) are frozen.
 pub const DEFAULT_TRAIN_FROM: usize = 8;
 
-/// One convolution: name (without `.weight`/`.bias`), output channels, input channels per
-/// group, kernel, stride, groups.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConvSpec {
-    /// Parameter name prefix, e.g. `backbone.block3.dw`.
-    pub name: String,
-    /// Output channels.
-    pub cout: usize,
-    /// Input channels per group.
-    pub cin: usize,
-    /// Kernel size.
-    pub k: usize,
-    /// Stride.
-    pub stride: usize,
-    /// Groups (`cout` for depth-wise).
-    pub groups: usize,
-}
-
-impl ConvSpec {
-    fn new(name: String, cout: usize, cin: usize, k: usize, stride: usize, groups: usize) -> Self {
-        Self {
-            name,
-            cout,
-            cin,
-            k,
-            stride,
-            groups,
-        }
-    }
-    /// The weight's shape `[cout, cin, k, k]`.
-    pub fn weight_shape(&self) -> Vec<usize> {
-        vec![self.cout, self.cin, self.k, self.k]
-    }
-}
+pub use crate::net::ConvSpec;
+use crate::net::{conv_param_shapes, conv_weights, load_named};
 
 /// Every backbone convolution in network order.
 pub fn convs() -> Vec<ConvSpec> {
-    let mut v = vec![ConvSpec::new("backbone.stem".into(), STEM_CHANNELS, 3, 3, 2, 1)];
+    let mut v = vec![ConvSpec::plain("backbone.stem".into(), STEM_CHANNELS, 3, 3, 2, 1)];
     for (i, &(cin, cout, k, s, e)) in BLOCKS.iter().enumerate() {
         let b = format!("backbone.block{i}");
         let h = cin * e;
         if e != 1 {
-            v.push(ConvSpec::new(format!("{b}.expand"), h, cin, 1, 1, 1));
+            v.push(ConvSpec::plain(format!("{b}.expand"), h, cin, 1, 1, 1));
         }
-        v.push(ConvSpec::new(format!("{b}.dw"), h, 1, k, s, h));
-        v.push(ConvSpec::new(format!("{b}.project"), cout, h, 1, 1, 1));
+        v.push(ConvSpec::plain(format!("{b}.dw"), h, 1, k, s, h));
+        v.push(ConvSpec::plain(format!("{b}.project"), cout, h, 1, 1, 1));
     }
     v
 }
@@ -189,18 +157,7 @@ impl EffnetConfig {
     /// frozen-head arch's from `seed`.
     pub fn init(&self, seed: u64) -> Result<Params, TrainError> {
         self.validate()?;
-        let mut shapes = Vec::new();
-        for c in convs() {
-            let t = self.trains(&c.name);
-            let fan_out = (c.cout / c.groups * c.k * c.k).max(1);
-            shapes.push((
-                format!("{}.weight", c.name),
-                c.weight_shape(),
-                Init::KaimingFanOut(fan_out),
-                t,
-            ));
-            shapes.push((format!("{}.bias", c.name), vec![c.cout], Init::Zeros, t));
-        }
+        let mut shapes = conv_param_shapes(&convs(), &|n| self.trains(n));
         let chans: Vec<usize> = TAPS.iter().map(|&i| BLOCKS[i].1).collect();
         shapes.extend(decoder_param_shapes(&chans, self.head_dim, 2));
         init_params(&shapes, seed)
@@ -214,19 +171,7 @@ impl EffnetConfig {
         seed: u64,
     ) -> Result<Params, TrainError> {
         let p = self.init(seed)?;
-        for (n, v) in p.iter().filter(|(n, _)| n.starts_with("backbone.")) {
-            let (_, s, d) = tensors
-                .iter()
-                .find(|(k, _, _)| k == n)
-                .ok_or_else(|| TrainError::MissingParam(n.clone()))?;
-            if s.as_slice() != v.dims() {
-                return Err(TrainError::Checkpoint(format!(
-                    "{n}: shape {s:?}, the network needs {:?}",
-                    v.dims()
-                )));
-            }
-            v.set(&Tensor::from_vec(d.clone(), s.as_slice(), &Device::Cpu)?)?;
-        }
+        load_named(&p, tensors, &|n| n.starts_with("backbone."))?;
         Ok(p)
     }
 }
@@ -251,16 +196,6 @@ pub fn normalise(chw: &mut [f32]) {
     }
 }
 
-fn weights(p: &Params, name: &str, trained: bool) -> Result<(Tensor, Tensor), TrainError> {
-    let w = p.get(&format!("{name}.weight"))?;
-    let b = p.get(&format!("{name}.bias"))?;
-    Ok(if trained {
-        (w.clone(), b.clone())
-    } else {
-        (w.detach(), b.detach())
-    })
-}
-
 /// Zero-pads `[B, C, H, W]` for a TF-SAME convolution of kernel `k`, stride 2.
 fn pad_same_stride2(x: &Tensor, k: usize) -> candle_core::Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
@@ -270,7 +205,7 @@ fn pad_same_stride2(x: &Tensor, k: usize) -> candle_core::Result<Tensor> {
 }
 
 fn conv(x: &Tensor, c: &ConvSpec, p: &Params, trained: bool) -> Result<Tensor, TrainError> {
-    let (w, b) = weights(p, &c.name, trained)?;
+    let (w, b) = conv_weights(p, &c.name, trained)?;
     Ok(if c.k == 1 {
         crate::ops::conv1x1(x, &w, Some(&b))?
     } else if c.groups == 1 {
@@ -460,19 +395,10 @@ impl<'a> EffnetTask<'a> {
                 target,
             })
         };
-        let views = vc.views.max(1);
         let mut train_v = Vec::with_capacity(train.len());
         for s in train {
-            let mut vs = Vec::with_capacity(views);
-            for v in 0..views {
-                let (img, target) = match v {
-                    0 => data::view(s, size, Augment::NONE, vc.fit, &mut rng),
-                    1 => data::view_flipped(s, size, vc.fit),
-                    _ => data::view(s, size, Augment::TRAIN, vc.fit, &mut rng),
-                };
-                vs.push(one(img, target)?);
-            }
-            train_v.push(vs);
+            let vs = data::training_views(s, size, vc.views, vc.fit, &mut rng);
+            train_v.push(vs.into_iter().map(|(img, target)| one(img, target)).collect::<Result<Vec<_>, _>>()?);
         }
         let mut val_v = Vec::with_capacity(val.len());
         for s in val {
@@ -488,55 +414,31 @@ impl<'a> EffnetTask<'a> {
     }
 }
 
-impl Task for EffnetTask<'_> {
-    fn train_len(&self) -> usize {
-        self.train.len()
+impl CachedViews for EffnetTask<'_> {
+    type View = CachedView;
+    fn train_views(&self) -> &[Vec<CachedView>] {
+        &self.train
     }
-    fn val_len(&self) -> usize {
-        self.val.len()
+    fn val_views(&self) -> &[CachedView] {
+        &self.val
     }
-    fn train_batch(
-        &self,
-        p: &Params,
-        idx: &[usize],
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
-        let mut views = Vec::with_capacity(idx.len());
-        for &i in idx {
-            let v = self
-                .train
-                .get(i)
-                .ok_or_else(|| TrainError::Config(format!("no training item {i}")))?;
-            views.push(&v[rng.below(v.len())]);
-        }
+    fn label_size(&self) -> usize {
+        self.size
+    }
+    fn target(view: &CachedView) -> &[u8] {
+        &view.target
+    }
+    /// The trainable blocks and the head on the views' cached prefixes.
+    fn forward(&self, p: &Params, views: &[&CachedView], mode: Mode) -> Result<Tensor, TrainError> {
         let pre: Vec<&Prefix> = views.iter().map(|v| &v.prefix).collect();
-        let masks = views
-            .iter()
-            .flat_map(|v| v.target.iter().copied())
-            .collect();
-        Ok((
-            forward_from_prefix(self.cfg, p, &pre, Mode::Train)?,
-            masks,
-            self.size,
-        ))
-    }
-    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
-        let v = self
-            .val
-            .get(i)
-            .ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
-        let logits = forward_from_prefix(self.cfg, p, &[&v.prefix], Mode::Eval)?;
-        Ok((
-            predict_mask(&logits, self.size, self.size, 1)?,
-            v.target.clone(),
-        ))
+        forward_from_prefix(self.cfg, p, &pre, mode)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trainer::{train, TrainConfig};
+    use crate::trainer::{testing, train, TrainConfig};
     use candle_core::DType;
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -613,41 +515,13 @@ mod tests {
         }
     }
 
-    fn toy(n: usize) -> Vec<Sample> {
-        (0..n)
-            .map(|k| {
-                let (w, h) = (40, 30);
-                let rgb = (0..w * h)
-                    .flat_map(|i| {
-                        let v = if i / w >= h / 2 {
-                            220
-                        } else {
-                            30 + (k * 9 % 40) as u8
-                        };
-                        [v, v / 2 + 20, v]
-                    })
-                    .collect();
-                let mask = (0..w * h)
-                    .map(|i| if i / w >= h / 2 { data::FREE } else { 0 })
-                    .collect();
-                Sample {
-                    stem: format!("s{k}"),
-                    rgb,
-                    target: mask,
-                    width: w,
-                    height: h,
-                }
-            })
-            .collect()
-    }
-
     #[test]
     fn tiny_finetune_learns_freezes_and_is_deterministic_and_resumable() {
         let cfg = EffnetConfig {
             train_from_block: 11,
             head_dim: 16,
         };
-        let data = toy(4);
+        let data = testing::toy(4);
         let vc = ViewConfig {
             size: 64,
             views: 3,
@@ -655,20 +529,8 @@ mod tests {
             seed: 2,
         };
         let dir = tempfile::tempdir().unwrap();
-        let tc = TrainConfig {
-            epochs: 4,
-            batch: 2,
-            lr: 0.02,
-            weight_decay: 5e-4,
-            momentum: 0.9,
-            seed: 5,
-            patience: 0,
-            checkpoint_dir: dir.path().join("a"),
-            arch: "efficientnet-lite0".into(),
-            stop_after: None,
-            min_certainty: 0.0,
-        };
-        let run = |ckpt: &str, stop: Option<usize>, resume: bool, init_seed: u64| {
+        let tc = testing::schedule(&dir.path().join("a"), "efficientnet-lite0", 4, 2, 0.02, 5);
+        let mut run = |tc: &TrainConfig, resume: bool, init_seed: u64| {
             let p = cfg.init(init_seed).unwrap();
             // The frozen part must be the same base in every run (as the CLI reads it).
             let base = cfg.init(3).unwrap();
@@ -676,31 +538,16 @@ mod tests {
                 v.set(base.get(n).unwrap()).unwrap();
             }
             let task = EffnetTask::prepare(&cfg, &p, &data, &data[..2], vc).unwrap();
-            let tc = TrainConfig {
-                checkpoint_dir: dir.path().join(ckpt),
-                stop_after: stop,
-                ..tc.clone()
-            };
-            let s = train(&task, &p, &tc, resume, &mut |_| {}).unwrap();
+            let s = train(&task, &p, tc, resume, &mut |_| {}).unwrap();
             (p, s)
         };
-        let (p, s) = run("a", None, false, 3);
-        assert!(s.epochs[3].loss < s.epochs[0].loss, "{:?}", s.epochs);
+        let (p, _) = testing::straight_equals_resumed(&tc, &mut run);
         let base = cfg.init(3).unwrap();
         let host = |q: &Params, n: &str| q.get(n).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(host(&p, "backbone.block10.dw.weight"), host(&base, "backbone.block10.dw.weight"), "a frozen block moved");
         assert_ne!(host(&p, "backbone.block12.dw.weight"), host(&base, "backbone.block12.dw.weight"), "a trainable block did not move");
         // Same seed: identical weights.
-        let (again, _) = run("c", None, false, 3);
-        for ((n, _, x), (_, _, y)) in p.to_host().unwrap().iter().zip(&again.to_host().unwrap()) {
-            assert_eq!(x, y, "{n}");
-        }
-        // Two epochs, then resume to four (from another head init): the same weights.
-        run("b", Some(2), false, 3);
-        let (r, rs) = run("b", None, true, 99);
-        assert_eq!(rs.epochs.len(), 2);
-        for ((n, _, x), (_, _, y)) in p.to_host().unwrap().iter().zip(&r.to_host().unwrap()) {
-            assert_eq!(x, y, "{n}");
-        }
+        let (again, _) = run(&TrainConfig { checkpoint_dir: dir.path().join("c"), ..tc }, false, 3);
+        testing::assert_same(&p, &again);
     }
 }

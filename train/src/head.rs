@@ -5,9 +5,8 @@
 use candle_core::Tensor;
 
 use crate::params::Params;
-use crate::rng::Rng;
 use crate::segformer::{decoder, decoder_param_shapes, init_params, Mode};
-use crate::trainer::{predict_mask, Task};
+use crate::trainer::CachedViews;
 use crate::TrainError;
 
 /// Cached features of one image view: maps `[1,C_i,h_i,w_i]` (finest first) and its target
@@ -36,56 +35,37 @@ pub struct FrozenHeadTask {
     pub size: usize,
 }
 
-impl Task for FrozenHeadTask {
-    fn train_len(&self) -> usize {
-        self.train.len()
+impl CachedViews for FrozenHeadTask {
+    type View = CachedView;
+    fn train_views(&self) -> &[Vec<CachedView>] {
+        &self.train
     }
-    fn val_len(&self) -> usize {
-        self.val.len()
+    fn val_views(&self) -> &[CachedView] {
+        &self.val
     }
-    fn train_batch(
-        &self,
-        p: &Params,
-        idx: &[usize],
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
-        let mut views = Vec::new();
-        for &i in idx {
-            let v = self
-                .train
-                .get(i)
-                .ok_or_else(|| TrainError::Config(format!("no training item {i}")))?;
-            views.push(&v[rng.below(v.len())]);
-        }
+    fn label_size(&self) -> usize {
+        self.size
+    }
+    fn target(view: &CachedView) -> &[u8] {
+        &view.target
+    }
+    /// The head on the views' feature maps, concatenated per scale.
+    fn forward(&self, p: &Params, views: &[&CachedView], mode: Mode) -> Result<Tensor, TrainError> {
         let scales = views.first().map(|v| v.feats.len()).unwrap_or(0);
         let mut feats = Vec::with_capacity(scales);
         for s in 0..scales {
             let parts: Vec<&Tensor> = views.iter().map(|v| &v.feats[s]).collect();
             feats.push(Tensor::cat(&parts, 0)?);
         }
-        let masks = views
-            .iter()
-            .flat_map(|v| v.target.iter().copied())
-            .collect();
-        Ok((decoder(p, &feats, Mode::Train)?, masks, self.size))
-    }
-    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
-        let v = self
-            .val
-            .get(i)
-            .ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
-        let logits = decoder(p, &v.feats, Mode::Eval)?;
-        Ok((
-            predict_mask(&logits, self.size, self.size, 1)?,
-            v.target.clone(),
-        ))
+        decoder(p, &feats, mode)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::trainer::{train, TrainConfig};
+    use crate::rng::Rng;
+    use crate::trainer::{testing, train, TrainConfig};
     use candle_core::Device;
 
     #[test]
@@ -125,17 +105,8 @@ mod tests {
         let p = init_head(&[1, 1], 8, 0).unwrap();
         let dir = tempfile::tempdir().unwrap();
         let tc = TrainConfig {
-            epochs: 30,
-            batch: 3,
-            lr: 0.05,
             weight_decay: 0.0,
-            momentum: 0.9,
-            seed: 0,
-            patience: 0,
-            checkpoint_dir: dir.path().to_path_buf(),
-            arch: "head".into(),
-            stop_after: None,
-            min_certainty: 0.0,
+            ..testing::schedule(dir.path(), "head", 30, 3, 0.05, 0)
         };
         let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
         let best = s.best.unwrap().0;

@@ -8,8 +8,11 @@
 //!   walkable-ground 2-class head.
 //! - [`efficientnet`]: EfficientNet-Lite0 (weights read from the `efficientnet_lite0` features
 //!   graph by the onnx crate) with the frozen-head arch's MLP head, fine-tuned from a block on.
+//! - [`net`]: what the fine-tuned backbones share (convolution specs, initialisation, loading).
 //! - [`data`]: image/mask pairing and validation, augmentation.
-//! - [`trainer`]: SGD with momentum, cross-entropy, validation IoU, checkpoints, resume.
+//! - [`trainer`]: the one training loop (SGD with momentum, cross-entropy, validation IoU,
+//!   checkpoints, resume, cancel) over a [`trainer::Task`]: a [`trainer::PhotoNet`] rendered
+//!   per batch or [`trainer::CachedViews`] computed once.
 
 pub use candle_core;
 
@@ -17,6 +20,7 @@ pub mod data;
 pub mod deeplab;
 pub mod efficientnet;
 pub mod head;
+pub mod net;
 pub mod ops;
 pub mod params;
 pub mod rng;
@@ -59,4 +63,7 @@ pub enum TrainError {
     /// Inconsistent settings.
     #[error("{0}")]
     Config(String),
+    /// [`trainer::TrainConfig::cancel`] was set; the last finished epoch is checkpointed.
+    #[error("training cancelled (the last finished epoch is in the checkpoint folder; resume continues from it)")]
+    Cancelled,
 }

@@ -61,6 +61,18 @@ pub struct TrainConfig {
     /// Pixels whose target certainty `|2p − 1|` is below this get no loss (0 = keep every
     /// pixel, weighted by its certainty; hard masks have certainty 1).
     pub min_certainty: f32,
+    /// Set to `true` (from another thread, a signal handler or a progress callback) to stop
+    /// before the next batch with [`TrainError::Cancelled`]; `last.safetensors` then holds the
+    /// last finished epoch, which a resumed run continues from.
+    pub cancel: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
+}
+
+impl TrainConfig {
+    fn cancelled(&self) -> bool {
+        self.cancel
+            .as_ref()
+            .is_some_and(|c| c.load(std::sync::atomic::Ordering::Relaxed))
+    }
 }
 
 /// Per-epoch report.
@@ -221,6 +233,9 @@ pub fn train(
         rng.shuffle(&mut order);
         let mut loss_sum = 0.0;
         for (bi, idx) in order.chunks(cfg.batch).enumerate() {
+            if cfg.cancelled() {
+                return Err(TrainError::Cancelled);
+            }
             let it = epoch * per_epoch + bi;
             let lr = cfg.lr * (1.0 - it as f64 / total as f64).max(0.0).powf(0.9);
             let (logits, targets, size) = task.train_batch(p, idx, &mut rng)?;
@@ -369,10 +384,20 @@ pub fn imagenet_normalise(chw: &mut [f32], n: usize) {
     }
 }
 
-/// SegFormer on photos: the [`Task`] for `--arch segformer-b0`.
-pub struct SegformerTask<'a> {
-    /// Architecture.
-    pub cfg: &'a crate::segformer::SegformerConfig,
+/// A network trained on photos rendered into views at every batch (SegFormer, DeepLab): its
+/// input convention and its forward pass. [`PhotoTask`] does the rest.
+pub trait PhotoNet {
+    /// Turns a view's CHW `[0, 1]` RGB into the network's input convention.
+    fn normalise(&self, chw: &mut [f32]);
+    /// Logits `[B, K, h, w]` of an input batch `[B, 3, S, S]`.
+    fn forward(&self, p: &Params, x: &Tensor, mode: Mode) -> Result<Tensor, TrainError>;
+}
+
+/// The [`Task`] of a [`PhotoNet`]: every batch renders its photos' views afresh (augmented for
+/// training, plain for validation).
+pub struct PhotoTask<'a, N> {
+    /// The network.
+    pub net: N,
     /// Training samples.
     pub train: &'a [crate::data::Sample],
     /// Validation samples.
@@ -385,15 +410,111 @@ pub struct SegformerTask<'a> {
     pub fit: Fit,
 }
 
-impl SegformerTask<'_> {
-    /// Batch input `[B,3,S,S]` (normalised) and masks.
+impl<N: PhotoNet> PhotoTask<'_, N> {
+    /// Batch input `[B,3,S,S]` (in the network's convention) and target bytes.
     pub fn input(
         &self,
         items: &[&crate::data::Sample],
         aug: crate::data::Augment,
         rng: &mut Rng,
     ) -> Result<(Tensor, Vec<u8>), TrainError> {
-        view_batch(items, self.size, aug, self.fit, rng, &|img| imagenet_normalise(img, self.size * self.size))
+        view_batch(items, self.size, aug, self.fit, rng, &|img| self.net.normalise(img))
+    }
+}
+
+impl<N: PhotoNet> Task for PhotoTask<'_, N> {
+    fn train_len(&self) -> usize {
+        self.train.len()
+    }
+    fn val_len(&self) -> usize {
+        self.val.len()
+    }
+    fn train_batch(
+        &self,
+        p: &Params,
+        idx: &[usize],
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
+        let items: Vec<&crate::data::Sample> =
+            idx.iter().filter_map(|&i| self.train.get(i)).collect();
+        let (x, m) = self.input(&items, self.aug, rng)?;
+        Ok((self.net.forward(p, &x, Mode::Train)?, m, self.size))
+    }
+    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
+        let s = item(self.val, i, "validation")?;
+        let (x, m) = self.input(&[s], crate::data::Augment::NONE, &mut Rng::new(0))?;
+        let logits = self.net.forward(p, &x, Mode::Eval)?;
+        Ok((predict_mask(&logits, self.size, self.size, 1)?, m))
+    }
+}
+
+/// SegFormer on photos: the [`Task`] for `--arch segformer-b0`.
+pub type SegformerTask<'a> = PhotoTask<'a, &'a crate::segformer::SegformerConfig>;
+
+impl PhotoNet for &crate::segformer::SegformerConfig {
+    fn normalise(&self, chw: &mut [f32]) {
+        let n = chw.len() / 3;
+        imagenet_normalise(chw, n)
+    }
+    fn forward(&self, p: &Params, x: &Tensor, mode: Mode) -> Result<Tensor, TrainError> {
+        crate::segformer::forward(self, p, x, mode)
+    }
+}
+
+/// Item `i` of `items`, or an error naming the set.
+pub fn item<'v, V>(items: &'v [V], i: usize, set: &str) -> Result<&'v V, TrainError> {
+    items
+        .get(i)
+        .ok_or_else(|| TrainError::Config(format!("no {set} item {i}")))
+}
+
+/// A task whose views were computed once and cached (the frozen head's feature maps,
+/// EfficientNet-Lite0's frozen prefix): each training item has several views, each epoch
+/// draws one per item. The blanket [`Task`] does the batching.
+pub trait CachedViews {
+    /// One cached view.
+    type View;
+    /// Per training item, its views.
+    fn train_views(&self) -> &[Vec<Self::View>];
+    /// Per validation item, one plain view.
+    fn val_views(&self) -> &[Self::View];
+    /// The side of the views' square targets.
+    fn label_size(&self) -> usize;
+    /// A view's target bytes (`label_size`², [`crate::data`]'s encoding).
+    fn target(view: &Self::View) -> &[u8];
+    /// Logits `[B, K, h, w]` of a batch of views.
+    fn forward(&self, p: &Params, views: &[&Self::View], mode: Mode) -> Result<Tensor, TrainError>;
+}
+
+impl<T: CachedViews> Task for T {
+    fn train_len(&self) -> usize {
+        self.train_views().len()
+    }
+    fn val_len(&self) -> usize {
+        self.val_views().len()
+    }
+    fn train_batch(
+        &self,
+        p: &Params,
+        idx: &[usize],
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
+        let mut views = Vec::with_capacity(idx.len());
+        for &i in idx {
+            let v = item(self.train_views(), i, "training")?;
+            views.push(item(v, rng.below(v.len()), "view")?);
+        }
+        let masks = views
+            .iter()
+            .flat_map(|v| T::target(v).iter().copied())
+            .collect();
+        Ok((self.forward(p, &views, Mode::Train)?, masks, self.label_size()))
+    }
+    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
+        let v = item(self.val_views(), i, "validation")?;
+        let logits = self.forward(p, &[v], Mode::Eval)?;
+        let size = self.label_size();
+        Ok((predict_mask(&logits, size, size, 1)?, T::target(v).to_vec()))
     }
 }
 
@@ -419,67 +540,53 @@ pub fn view_batch(
     Ok((Tensor::from_vec(x, (items.len(), 3, size, size), &Device::Cpu)?, m))
 }
 
-impl Task for SegformerTask<'_> {
-    fn train_len(&self) -> usize {
-        self.train.len()
-    }
-    fn val_len(&self) -> usize {
-        self.val.len()
-    }
-    fn train_batch(
-        &self,
-        p: &Params,
-        idx: &[usize],
-        rng: &mut Rng,
-    ) -> Result<(Tensor, Vec<u8>, usize), TrainError> {
-        let items: Vec<&crate::data::Sample> =
-            idx.iter().filter_map(|&i| self.train.get(i)).collect();
-        let (x, m) = self.input(&items, self.aug, rng)?;
-        Ok((
-            crate::segformer::forward(self.cfg, p, &x, Mode::Train)?,
-            m,
-            self.size,
-        ))
-    }
-    fn val_item(&self, p: &Params, i: usize) -> Result<(Vec<u8>, Vec<u8>), TrainError> {
-        let s = self
-            .val
-            .get(i)
-            .ok_or_else(|| TrainError::Config(format!("no validation item {i}")))?;
-        let (x, m) = self.input(&[s], crate::data::Augment::NONE, &mut Rng::new(0))?;
-        let logits = crate::segformer::forward(self.cfg, p, &x, Mode::Eval)?;
-        Ok((predict_mask(&logits, self.size, self.size, 1)?, m))
-    }
-}
-
+/// Shared by the architectures' tests: a schedule, and the check that a run resumed half-way
+/// gives the weights of one run straight through.
 #[cfg(test)]
-mod tests {
+pub(crate) mod testing {
     use super::*;
-    use crate::data::{Augment, Sample};
-    use crate::segformer::SegformerConfig;
 
-    fn toy(n: usize) -> Vec<Sample> {
-        // Bottom half bright = free.
+    /// A test schedule: `epochs` of `batch` at `lr`, momentum 0.9, weight decay 5e-4, no
+    /// patience, checkpoints in `dir`.
+    pub fn schedule(dir: &Path, arch: &str, epochs: usize, batch: usize, lr: f64, seed: u64) -> TrainConfig {
+        TrainConfig {
+            epochs,
+            batch,
+            lr,
+            weight_decay: 5e-4,
+            momentum: 0.9,
+            seed,
+            patience: 0,
+            checkpoint_dir: dir.to_path_buf(),
+            arch: arch.into(),
+            stop_after: None,
+            min_certainty: 0.0,
+            cancel: None,
+        }
+    }
+
+    /// `n` 40×30 photos whose bottom half (bright) is free, the top half a shade per photo.
+    pub fn toy(n: usize) -> Vec<crate::data::Sample> {
         (0..n)
             .map(|k| {
-                let (w, h) = (48, 40);
+                let (w, h) = (40, 30);
                 let rgb = (0..w * h)
                     .flat_map(|i| {
                         let v = if i / w >= h / 2 {
-                            230
+                            220
                         } else {
-                            20 + (k * 7 % 40) as u8
+                            30 + (k * 9 % 40) as u8
                         };
-                        [v, v, v]
+                        [v, v / 2 + 20, v]
                     })
                     .collect();
-                let target = (0..w * h)
+                let mask = (0..w * h)
                     .map(|i| if i / w >= h / 2 { crate::data::FREE } else { 0 })
                     .collect();
-                Sample {
+                crate::data::Sample {
                     stem: format!("s{k}"),
                     rgb,
-                    target,
+                    target: mask,
                     width: w,
                     height: h,
                 }
@@ -487,12 +594,48 @@ mod tests {
             .collect()
     }
 
+    /// Asserts two parameter sets are equal, tensor by tensor.
+    pub fn assert_same(a: &Params, b: &Params) {
+        for ((n, _, x), (_, _, y)) in a.to_host().unwrap().iter().zip(&b.to_host().unwrap()) {
+            assert_eq!(x, y, "{n}");
+        }
+    }
+
+    /// `run(schedule, resume, init seed)` trains a fresh model: straight through (init seed 3),
+    /// then two epochs and a resume from another initialisation (seed 99) in a sibling folder.
+    /// The loss must fall and the resumed weights equal the straight run's; returns the latter.
+    pub fn straight_equals_resumed(
+        tc: &TrainConfig,
+        run: &mut dyn FnMut(&TrainConfig, bool, u64) -> (Params, Summary),
+    ) -> (Params, Summary) {
+        let (p, s) = run(tc, false, 3);
+        assert_eq!(s.epochs.len(), tc.epochs);
+        assert!(s.epochs[tc.epochs - 1].loss < s.epochs[0].loss, "{:?}", s.epochs);
+        let half = TrainConfig {
+            stop_after: Some(2),
+            checkpoint_dir: tc.checkpoint_dir.with_extension("resumed"),
+            ..tc.clone()
+        };
+        run(&half, false, 3);
+        let (q, r) = run(&TrainConfig { stop_after: None, ..half }, true, 99);
+        assert_eq!(r.epochs.len(), tc.epochs - 2);
+        assert_same(&p, &q);
+        (p, s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::Augment;
+    use crate::segformer::SegformerConfig;
+
     #[test]
     fn tiny_segformer_learns_and_resume_is_deterministic() {
         let cfg = SegformerConfig::tiny(2);
-        let data = toy(4);
+        let data = testing::toy(4);
         let task = SegformerTask {
-            cfg: &cfg,
+            net: &cfg,
             train: &data,
             val: &data[..2],
             size: 32,
@@ -500,43 +643,12 @@ mod tests {
             fit: Fit::Letterbox,
         };
         let dir = tempfile::tempdir().unwrap();
-        let tc = TrainConfig {
-            epochs: 4,
-            batch: 2,
-            lr: 0.05,
-            weight_decay: 5e-4,
-            momentum: 0.9,
-            seed: 3,
-            patience: 0,
-            checkpoint_dir: dir.path().join("a"),
-            arch: "segformer-tiny".into(),
-            stop_after: None,
-            min_certainty: 0.0,
-        };
-        let p = cfg.init(3).unwrap();
-        let s = train(&task, &p, &tc, false, &mut |_| {}).unwrap();
-        assert_eq!(s.epochs.len(), 4);
-        assert!(s.epochs[3].loss < s.epochs[0].loss, "{:?}", s.epochs);
-        // Two epochs, then resume to four: same weights as four in one go.
-        let tc2 = TrainConfig {
-            stop_after: Some(2),
-            checkpoint_dir: dir.path().join("b"),
-            ..tc.clone()
-        };
-        let q = cfg.init(3).unwrap();
-        train(&task, &q, &tc2, false, &mut |_| {}).unwrap();
-        let q2 = cfg.init(99).unwrap();
-        let tc3 = TrainConfig {
-            stop_after: None,
-            ..tc2
-        };
-        let r = train(&task, &q2, &tc3, true, &mut |_| {}).unwrap();
-        assert_eq!(r.epochs.len(), 2);
-        let a = p.to_host().unwrap();
-        let b = q2.to_host().unwrap();
-        for ((n, _, x), (_, _, y)) in a.iter().zip(&b) {
-            assert_eq!(x, y, "{n}");
-        }
+        let tc = testing::schedule(&dir.path().join("a"), "segformer-tiny", 4, 2, 0.05, 3);
+        testing::straight_equals_resumed(&tc, &mut |tc, resume, seed| {
+            let p = cfg.init(seed).unwrap();
+            let s = train(&task, &p, tc, resume, &mut |_| {}).unwrap();
+            (p, s)
+        });
     }
 
     #[test]

@@ -1,19 +1,14 @@
-//! `freespace train`: argument parsing, input checks, the progress bar, ONNX export of the
-//! trained model in the segmenter layout (with its manifest) and optional predictions through
-//! the exported model. The training itself is `freespace_train` (train/).
+//! `freespace train`: argument parsing, the output checks, the photos, the progress bar and
+//! optional predictions through the exported model. The flags name a [`Recipe`]
+//! (`freespace_recipe`: input-policy checks, feature caching, training, export).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use freespace_labeller::eval::read_stem_list;
-use freespace_onnx::export::{export_segformer, manifest_fit, segformer_manifest};
-use freespace_labeller::models::manifest::presets::ADE20K_WALKABLE;
-use freespace_onnx::frozen_head::{self, FrozenHeadConfig};
-use freespace_onnx::OnnxModel;
-use freespace_train::data::{self, Augment, Fit, TargetKind};
-use freespace_train::segformer::SegformerConfig;
-use freespace_train::trainer::{self, Event, SegformerTask, TrainConfig};
+use freespace_recipe::{Arch as RecipeArch, Fit, Progress, Recipe, Run, Schedule, TargetKind};
+use freespace_train::data;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::ModelsDir;
@@ -193,15 +188,6 @@ fn parse_output_stride(s: &str) -> std::result::Result<usize, String> {
     }
 }
 
-/// `--output-stride` (8 or 16, as parsed).
-fn output_stride(px: usize) -> freespace_onnx::deeplab::OutputStride {
-    if px == 16 {
-        freespace_onnx::deeplab::OutputStride::Sixteen
-    } else {
-        freespace_onnx::deeplab::OutputStride::Eight
-    }
-}
-
 /// Parses `WIDTHxHEIGHT` (e.g. `225x169`).
 fn parse_export_size(s: &str) -> std::result::Result<(usize, usize), String> {
     let (w, h) = s
@@ -261,6 +247,41 @@ impl TrainArgs {
     }
 }
 
+impl TrainArgs {
+    /// The recipe these flags name (every training setting; the deployed recipe is
+    /// [`Recipe::default`], which `train`'s own defaults are not).
+    pub fn recipe(&self) -> Recipe {
+        Recipe {
+            arch: match self.arch {
+                Arch::SegformerB0 => RecipeArch::SegformerB0,
+                Arch::FrozenHead => RecipeArch::FrozenHead,
+                Arch::DeeplabV3Ade => RecipeArch::DeeplabV3Ade,
+                Arch::EfficientnetLite0 => RecipeArch::EfficientnetLite0,
+            },
+            features: self.features.clone(),
+            base: self.base.clone(),
+            size: self.size,
+            output_stride: self.output_stride,
+            export_size: self.export_size,
+            views: self.views,
+            head_dim: self.head_dim,
+            fit: self.fit.into(),
+            train_from_block: self.train_from_block,
+            init: self.init.clone(),
+            ade_head: self.ade_head,
+            schedule: Schedule {
+                epochs: self.epochs,
+                batch: self.batch,
+                lr: self.lr,
+                weight_decay: self.wd,
+                patience: self.patience,
+                min_certainty: self.min_certainty,
+            },
+            seed: self.seed,
+        }
+    }
+}
+
 fn check_writable(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir)
         .with_context(|| format!("cannot create the output folder {}", dir.display()))?;
@@ -271,61 +292,11 @@ fn check_writable(dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Runs `freespace train`.
+/// Runs `freespace train`: the recipe's checks (before any photo is read), the output checks,
+/// the photos, then [`freespace_recipe::Checked::train`] with a progress bar.
 pub fn run(a: TrainArgs) -> Result<()> {
-    if a.size == 0 || (a.arch == Arch::SegformerB0 && a.size % 32 != 0) {
-        bail!("--size must be a positive multiple of 32 (got {})", a.size);
-    }
-    if a.ade_head && a.arch != Arch::SegformerB0 {
-        bail!("--ade-head applies to --arch segformer-b0 (the frozen head has no pretrained classifier)");
-    }
-    let deeplab_base = if a.arch == Arch::DeeplabV3Ade {
-        freespace_train::deeplab::check_size(a.size).map_err(|e| anyhow::anyhow!("--size: {e}"))?;
-        if a.fit == FitArg::Stretch {
-            bail!("--arch deeplabv3-ade trains letterboxed, as its prior's input policy; drop --fit stretch");
-        }
-        if a.init.is_some() {
-            bail!("--init is for segformer-b0; --arch deeplabv3-ade starts from --base");
-        }
-        // The base model is read (and its graph checked) before any photo is.
-        Some(
-            freespace_onnx::deeplab::open_base(&a.models.dir().join(&a.base))
-                .map_err(anyhow::Error::msg)?,
-        )
-    } else {
-        None
-    };
-    if a.arch == Arch::FrozenHead {
-        // The features model must serve --size before any photo is read.
-        let dir = a.models.dir().join(&a.features);
-        let manifest = frozen_head::check_with(&dir, a.size, output_stride(a.output_stride))?;
-        if let Some(es) = a.export_size {
-            frozen_head::check_export_size(&dir, &manifest, es)?;
-        }
-    } else if a.export_size.is_some() || a.output_stride != 8 {
-        bail!("--export-size and --output-stride apply to --arch frozen-head");
-    }
-    let effnet_base = if a.arch == Arch::EfficientnetLite0 {
-        freespace_train::efficientnet::check_size(a.size)
-            .map_err(|e| anyhow::anyhow!("--size: {e}"))?;
-        effnet_config(&a).validate()?;
-        if a.init.is_some() {
-            bail!("--init is for segformer-b0; --arch efficientnet-lite0 starts from --features");
-        }
-        // The features model is read (and its graph checked) before any photo is.
-        Some(
-            freespace_onnx::efficientnet::finetune::open_base(
-                &a.models.dir().join(&a.features),
-                a.size,
-            )
-            .map_err(anyhow::Error::msg)?,
-        )
-    } else {
-        None
-    };
-    if a.batch == 0 || a.epochs == 0 {
-        bail!("--batch and --epochs must be at least 1");
-    }
+    let recipe = a.recipe();
+    let checked = recipe.check(&a.models.dir())?;
     if a.out.extension().and_then(|e| e.to_str()) != Some("onnx") {
         bail!("--out must name an .onnx file (got {})", a.out.display());
     }
@@ -383,334 +354,91 @@ pub fn run(a: TrainArgs) -> Result<()> {
         train.len(),
         val.len()
     );
-    if a.arch == Arch::FrozenHead {
-        return run_frozen_head(&a, &train, &val, &out_dir, &ckpt);
-    }
-    if let Some(base) = &deeplab_base {
-        return run_deeplab(&a, base, &train, &val, &out_dir, &ckpt);
-    }
-    if let Some(base) = &effnet_base {
-        return run_effnet(&a, base, &train, &val, &out_dir, &ckpt);
-    }
-
-    let cfg = if a.ade_head {
-        SegformerConfig::b0_ade(ADE20K_WALKABLE.iter().map(|c| c - 1).collect())
-    } else {
-        SegformerConfig::b0(2)
+    let run = Run {
+        models_dir: a.models.dir(),
+        out: a.out.clone(),
+        checkpoints: ckpt,
+        resume: a.resume,
+        stop_after: a.stop_after,
+        threads: a.threads.unwrap_or(0),
+        export_only: a.export_only,
+        cancel: None,
     };
-    let p = cfg.init(a.seed)?;
-    if let Some(init) = &a.init {
-        let (loaded, skipped) = p
-            .clone()
-            .load_safetensors(init)
-            .with_context(|| format!("loading {}", init.display()))?;
-        eprintln!(
-            "{}: {} tensors loaded, {} skipped",
-            init.display(),
-            loaded.len(),
-            skipped.len()
-        );
-        if a.ade_head && !loaded.iter().any(|n| n == "decode_head.classifier.weight") {
-            bail!(
-                "--ade-head: {} has no 150-class ADE20K classifier (decode_head.classifier.weight [150, 256]); use the safetensors of nvidia/segformer-b0-finetuned-ade-512-512, or drop --ade-head",
-                init.display()
-            );
-        }
-    }
-    eprintln!("SegFormer-B0: {} trainable parameters", p.count_trainable());
-    if !a.export_only {
-        let task = SegformerTask {
-            cfg: &cfg,
-            train: &train,
-            val: &val,
-            size: a.size,
-            aug: Augment::TRAIN,
-            fit: a.fit.into(),
-        };
-        run_training(
-            &task,
-            &p,
-            &train_config(&a, &ckpt, "segformer-b0"),
-            a.resume,
-        )?;
-    }
-    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
-        .context("loading the best checkpoint")?;
-    let model = export_segformer(&cfg, &p.to_host()?, a.size)?;
-    let file = save_onnx(&model, &a.out)?;
-    let file = file.as_str();
-    let mut manifest = segformer_manifest(file, a.size);
-    manifest.input.fit = manifest_fit(a.fit.into());
-    let manifest = manifest.save(&out_dir)?;
-    println!("wrote {} and {}", a.out.display(), manifest.display());
+    let mut bar = TrainBar::default();
+    let trained = checked.train(&train, &val, &run, &mut |p| bar.show(p))?;
+    bar.finish();
+    println!("wrote {} and {}", a.out.display(), trained.manifest.display());
     if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
         predict_dir(&out_dir, images, out, a.threads.unwrap_or(0))?;
     }
     Ok(())
 }
 
-/// Writes an exported model and returns its file name (for the manifest's `file`).
-fn save_onnx(model: &OnnxModel, out: &Path) -> Result<String> {
-    model
-        .save(out)
-        .with_context(|| format!("writing {}", out.display()))?;
-    Ok(out
-        .file_name()
-        .and_then(|f| f.to_str())
-        .unwrap_or("model.onnx")
-        .to_string())
+/// The progress of a recipe run on the terminal: a bar over the batches (loss and the last
+/// validation IoU), one line per epoch and per note.
+#[derive(Default)]
+pub struct TrainBar {
+    bar: Option<ProgressBar>,
+    last_val: String,
 }
 
-fn train_config(a: &TrainArgs, ckpt: &Path, arch: &str) -> TrainConfig {
-    TrainConfig {
-        epochs: a.epochs,
-        batch: a.batch,
-        lr: a.lr,
-        weight_decay: a.wd,
-        momentum: 0.9,
-        seed: a.seed,
-        patience: a.patience,
-        checkpoint_dir: ckpt.to_path_buf(),
-        arch: arch.into(),
-        stop_after: a.stop_after,
-        min_certainty: a.min_certainty,
-    }
-}
-
-/// Trains with a progress bar (loss and last val IoU) and one line per epoch.
-fn run_training(
-    task: &dyn trainer::Task,
-    p: &freespace_train::params::Params,
-    tc: &TrainConfig,
-    resume: bool,
-) -> Result<()> {
-    let bar = ProgressBar::new((tc.epochs * task.train_len().div_ceil(tc.batch)) as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} batches {elapsed}<{eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let mut last_val = String::new();
-    let s = trainer::train(task, p, tc, resume, &mut |e| match e {
-        Event::Batch(ep, bi, per, l) => {
-            bar.set_position((ep * per + bi + 1) as u64);
-            bar.set_message(format!("epoch {} loss {l:.4}{last_val}", ep + 1));
-        }
-        Event::Epoch(r) => {
-            last_val = r
-                .val_iou
-                .map(|v| format!(" val IoU {v:.4}"))
-                .unwrap_or_default();
-            let line = format!(
-                "epoch {:>3}: loss {:.4}{} ({:.2} img/s){}",
-                r.epoch + 1,
-                r.loss,
-                last_val,
-                r.images_per_s,
-                if r.best { " *" } else { "" }
-            );
-            if bar.is_hidden() {
-                eprintln!("{line}");
-            } else {
-                bar.println(line);
+impl TrainBar {
+    /// Shows one progress event.
+    pub fn show(&mut self, p: Progress<'_>) {
+        match p {
+            Progress::Note(line) => self.line(line),
+            Progress::Batch {
+                epoch,
+                batch,
+                per_epoch,
+                epochs,
+                loss,
+            } => {
+                let bar = self.bar.get_or_insert_with(|| {
+                    let b = ProgressBar::new((epochs * per_epoch) as u64);
+                    b.set_style(
+                        ProgressStyle::with_template(
+                            "{bar:30} {pos}/{len} batches {elapsed}<{eta} {msg}",
+                        )
+                        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+                    );
+                    b
+                });
+                bar.set_position((epoch * per_epoch + batch + 1) as u64);
+                bar.set_message(format!("epoch {} loss {loss:.4}{}", epoch + 1, self.last_val));
             }
+            Progress::Epoch(r) => {
+                self.last_val = r
+                    .val_iou
+                    .map(|v| format!(" val IoU {v:.4}"))
+                    .unwrap_or_default();
+                let line = format!(
+                    "epoch {:>3}: loss {:.4}{} ({:.2} img/s){}",
+                    r.epoch + 1,
+                    r.loss,
+                    self.last_val,
+                    r.images_per_s,
+                    if r.best { " *" } else { "" }
+                );
+                self.line(&line);
+            }
+            Progress::Trained => self.finish(),
         }
-    })?;
-    bar.finish_and_clear();
-    if s.stopped_early {
-        eprintln!("early stop (patience {})", tc.patience);
     }
-    match s.best {
-        // Without a validation set the trainer ranks epochs by (negated) training loss.
-        Some((_, e)) if task.val_len() == 0 => eprintln!(
-            "best epoch {} (lowest training loss; no validation set)",
-            e + 1
-        ),
-        Some((b, e)) => eprintln!("best epoch {} (val IoU {b:.4})", e + 1),
-        None => {}
-    }
-    Ok(())
-}
 
-fn run_frozen_head(
-    a: &TrainArgs,
-    train: &[data::Sample],
-    val: &[data::Sample],
-    out_dir: &Path,
-    ckpt: &Path,
-) -> Result<()> {
-    let cfg = FrozenHeadConfig {
-        features_dir: a.models.dir().join(&a.features),
-        size: a.size,
-        views: a.views,
-        head_dim: a.head_dim,
-        seed: a.seed,
-        threads: a.threads.unwrap_or(0),
-        fit: a.fit.into(),
-        export_size: a.export_size,
-        output_stride: output_stride(a.output_stride),
-    };
-    let prepared = frozen_head::prepare(&cfg, train, val)?;
-    eprintln!(
-        "cached {} feature views in {:.1} s ({:.1} ms each)",
-        prepared.views_cached,
-        prepared.cache_s,
-        prepared.cache_s * 1e3 / prepared.views_cached.max(1) as f64
-    );
-    let shapes: Vec<String> = prepared
-        .feature_shapes
-        .iter()
-        .map(|d| format!("{d:?}"))
-        .collect();
-    eprintln!("features {}: {}", a.features, shapes.join(" "));
-    if let Some(side) = prepared.backbone.resized_from() {
-        eprintln!(
-            "features {}: the DeepLab graph (fixed at {side}²) rewritten to {}² at output stride {}",
-            a.features,
-            a.size,
-            prepared.backbone.output_stride().pixels()
-        );
+    fn line(&self, line: &str) {
+        match &self.bar {
+            Some(b) if !b.is_hidden() => b.println(line),
+            _ => eprintln!("{line}"),
+        }
     }
-    eprintln!(
-        "frozen head: {} trainable parameters",
-        prepared.params.count_trainable()
-    );
-    if !a.export_only {
-        run_training(
-            &prepared.task,
-            &prepared.params,
-            &train_config(a, ckpt, "frozen-head"),
-            a.resume,
-        )?;
-    }
-    trainer::load_weights(&prepared.params, &ckpt.join("best.safetensors"))
-        .context("loading the best checkpoint")?;
-    let manifest = frozen_head::export(&prepared, &a.features, &a.out)?;
-    println!("wrote {} and {}", a.out.display(), manifest.display());
-    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
-        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
-    }
-    Ok(())
-}
 
-/// `--arch deeplabv3-ade`: fine-tunes the ADE20K DeepLab from `base` and exports it by
-/// rewriting the base graph (`freespace_onnx::deeplab`).
-fn run_deeplab(
-    a: &TrainArgs,
-    base: &freespace_onnx::deeplab::DeeplabBase,
-    train: &[data::Sample],
-    val: &[data::Sample],
-    out_dir: &Path,
-    ckpt: &Path,
-) -> Result<()> {
-    use freespace_train::deeplab::{DeeplabConfig, DeeplabTask};
-    let cfg = DeeplabConfig {
-        free_classes: base.free_classes.clone(),
-        train_from_block: a
-            .train_from_block
-            .unwrap_or(freespace_train::deeplab::DEFAULT_TRAIN_FROM),
-    };
-    let p = cfg.load(&base.tensors)?;
-    eprintln!(
-        "DeepLabV3-ADE from {}: {} of {} parameters trainable (blocks {}+, ASPP, decoder, classifier); free = ADE20K classes {:?}",
-        base.onnx.display(),
-        p.count_trainable(),
-        p.iter().map(|(_, v)| v.elem_count()).sum::<usize>(),
-        cfg.train_from_block,
-        cfg.free_classes
-    );
-    if !a.export_only {
-        let task = DeeplabTask {
-            cfg: &cfg,
-            train,
-            val,
-            size: a.size,
-            aug: Augment::TRAIN,
-        };
-        run_training(&task, &p, &train_config(a, ckpt, "deeplabv3-ade"), a.resume)?;
+    /// Clears the bar.
+    pub fn finish(&mut self) {
+        if let Some(b) = self.bar.take() {
+            b.finish_and_clear();
+        }
     }
-    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
-        .context("loading the best checkpoint")?;
-    let manifest =
-        freespace_onnx::deeplab::export_folder(base, &cfg, &p.to_host()?, a.size, &a.out)?;
-    println!("wrote {} and {}", a.out.display(), manifest.display());
-    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
-        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
-    }
-    Ok(())
-}
-
-/// The `--arch efficientnet-lite0` settings of the arguments.
-fn effnet_config(a: &TrainArgs) -> freespace_train::efficientnet::EffnetConfig {
-    freespace_train::efficientnet::EffnetConfig {
-        train_from_block: a
-            .train_from_block
-            .unwrap_or(freespace_train::efficientnet::DEFAULT_TRAIN_FROM),
-        head_dim: a.head_dim,
-    }
-}
-
-/// `--arch efficientnet-lite0`: fine-tunes EfficientNet-Lite0 from the features folder's
-/// weights with the MLP head, and exports it by rewriting that graph
-/// (`freespace_onnx::efficientnet::finetune`).
-fn run_effnet(
-    a: &TrainArgs,
-    base: &freespace_onnx::efficientnet::finetune::EffnetBase,
-    train: &[data::Sample],
-    val: &[data::Sample],
-    out_dir: &Path,
-    ckpt: &Path,
-) -> Result<()> {
-    use freespace_train::efficientnet::{EffnetTask, ViewConfig};
-    let cfg = effnet_config(a);
-    let p = cfg.load(&base.tensors, a.seed)?;
-    eprintln!(
-        "EfficientNet-Lite0 from {}: {} of {} parameters trainable (blocks {}+ and the head; batch norm folded, frozen)",
-        base.onnx.display(),
-        p.count_trainable(),
-        p.iter().map(|(_, v)| v.elem_count()).sum::<usize>(),
-        cfg.train_from_block,
-    );
-    if !a.export_only {
-        let t = std::time::Instant::now();
-        let vc = ViewConfig {
-            size: a.size,
-            views: a.views,
-            fit: a.fit.into(),
-            seed: a.seed,
-        };
-        let task = EffnetTask::prepare(&cfg, &p, train, val, vc)?;
-        let n = task.train.iter().map(Vec::len).sum::<usize>() + task.val.len();
-        let frozen = match cfg.train_from_block {
-            0 => "nothing frozen".to_string(),
-            1 => "frozen: the stem and block 0".to_string(),
-            b => format!("frozen: the stem and blocks 0–{}", b - 1),
-        };
-        eprintln!(
-            "cached {n} views ({frozen}) in {:.1} s",
-            t.elapsed().as_secs_f64()
-        );
-        run_training(
-            &task,
-            &p,
-            &train_config(a, ckpt, "efficientnet-lite0"),
-            a.resume,
-        )?;
-    }
-    trainer::load_weights(&p, &ckpt.join("best.safetensors"))
-        .context("loading the best checkpoint")?;
-    let manifest = freespace_onnx::efficientnet::finetune::export_folder(
-        base,
-        &p.to_host()?,
-        a.size,
-        a.fit.into(),
-        cfg.train_from_block,
-        &a.out,
-    )?;
-    println!("wrote {} and {}", a.out.display(), manifest.display());
-    if let (Some(images), Some(out)) = (&a.predict, &a.predict_out) {
-        predict_dir(out_dir, images, out, a.threads.unwrap_or(0))?;
-    }
-    Ok(())
 }
 
 /// Segments every photo in `images` with the model folder `model_dir` through
