@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{annotate, eval, fleet, label, merge, models, onnx, positives, predict, self_train, serve, train};
+use cmd::{adapt, annotate, eval, fleet, label, merge, models, onnx, positives, predict, self_train, serve, train};
 
 #[derive(Parser)]
 #[command(
@@ -43,6 +43,10 @@ enum Command {
     /// Label a folder, train the frozen-backbone head on those automatic masks and relabel every
     /// photo with it (self-training; no ground truth is read).
     SelfTrain(self_train::SelfTrainArgs),
+    /// The paper's loop in one command: positives of robot logs (or folders of photos),
+    /// teacher labels, a student by the deployed recipe, scored against the installed
+    /// segmenter on held-out frames and installed if not worse (resumable; HTML report).
+    Adapt(adapt::AdaptArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(serve::ServeArgs),
     /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability,
@@ -103,6 +107,7 @@ fn main() -> Result<()> {
         }
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
+        Command::Adapt(a) => adapt::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),
         Command::Ros2(a) => freespace_ros2::cli::run(a).context("freespace ros2"),
         Command::Models { command } => models::run(command),

@@ -22,47 +22,12 @@ pub struct PositivesArgs {
     /// Output folder (positives/*.png, manifest.csv/json, summary.json/txt).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Camera topic (sensor_msgs/Image or CompressedImage).
-    #[arg(long)]
-    image_topic: Option<String>,
-    /// Wheel topic (sensor_msgs/JointState or nav_msgs/Odometry).
-    #[arg(long)]
-    wheel_topic: Option<String>,
-    /// Laser topic (sensor_msgs/LaserScan).
-    #[arg(long)]
-    laser_topic: Option<String>,
+    /// The topics and the rules.
+    #[command(flatten)]
+    rules: RuleArgs,
     /// Use the suggested topic for every role not given.
     #[arg(long)]
     auto: bool,
-    /// Minimum wheel speed, m/s.
-    #[arg(long, default_value_t = 1.0)]
-    speed: f64,
-    /// Window centred on each frame, s.
-    #[arg(long, default_value_t = 2.5)]
-    window: f64,
-    /// Minimum frontal laser range, m.
-    #[arg(long, default_value_t = 1.2)]
-    min_range: f64,
-    /// Frontal sector FROM:TO in degrees (0 = ahead, counter-clockwise positive).
-    #[arg(long, default_value = "-30:30", allow_hyphen_values = true)]
-    sector: String,
-    /// Wheel radius, m (needed for JointState: rad/s -> m/s).
-    #[arg(long)]
-    wheel_radius: Option<f64>,
-    /// Comma-separated wheel joint names (default: every joint with a velocity).
-    #[arg(long, value_delimiter = ',')]
-    wheel_joints: Vec<String>,
-    /// Track width for Odometry wheel topics, m: derives left/right wheel speeds.
-    #[arg(long)]
-    track_width: Option<f64>,
-    /// Time-alignment tolerance between topics, s.
-    #[arg(long, default_value_t = 0.1)]
-    tolerance: f64,
-    /// Obstacle rule: `window` = no laser reading within --min-range in any scan of the window
-    /// (the paper's statement; scans must cover the window), `frame` = in the scan at the
-    /// frame's time only.
-    #[arg(long, value_enum, default_value = "window")]
-    laser_window: crate::LaserWindow,
     /// Label only: write the manifests, no images.
     #[arg(long)]
     dry_run: bool,
@@ -71,11 +36,76 @@ pub struct PositivesArgs {
     quiet: bool,
 }
 
+/// The positives rules' options (topics, thresholds, windows), shared by `freespace positives`
+/// and `freespace adapt`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RuleArgs {
+    /// Camera topic (sensor_msgs/Image or CompressedImage).
+    #[arg(long)]
+    pub image_topic: Option<String>,
+    /// Wheel topic (sensor_msgs/JointState or nav_msgs/Odometry).
+    #[arg(long)]
+    pub wheel_topic: Option<String>,
+    /// Laser topic (sensor_msgs/LaserScan).
+    #[arg(long)]
+    pub laser_topic: Option<String>,
+    /// Minimum wheel speed, m/s.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Window centred on each frame, s.
+    #[arg(long, default_value_t = 2.5)]
+    pub window: f64,
+    /// Minimum frontal laser range, m.
+    #[arg(long, default_value_t = 1.2)]
+    pub min_range: f64,
+    /// Frontal sector FROM:TO in degrees (0 = ahead, counter-clockwise positive).
+    #[arg(long, default_value = "-30:30", allow_hyphen_values = true)]
+    pub sector: String,
+    /// Wheel radius, m (needed for JointState: rad/s -> m/s).
+    #[arg(long)]
+    pub wheel_radius: Option<f64>,
+    /// Comma-separated wheel joint names (default: every joint with a velocity).
+    #[arg(long, value_delimiter = ',')]
+    pub wheel_joints: Vec<String>,
+    /// Track width for Odometry wheel topics, m: derives left/right wheel speeds.
+    #[arg(long)]
+    pub track_width: Option<f64>,
+    /// Time-alignment tolerance between topics, s.
+    #[arg(long, default_value_t = 0.1)]
+    pub tolerance: f64,
+    /// Obstacle rule: `window` = no laser reading within --min-range in any scan of the window
+    /// (the paper's statement; scans must cover the window), `frame` = in the scan at the
+    /// frame's time only.
+    #[arg(long, value_enum, default_value = "window")]
+    pub laser_window: crate::LaserWindow,
+}
+
+impl RuleArgs {
+    /// The rules' configuration (the sector parsed and checked).
+    pub fn config(&self) -> Result<PositivesConfig, crate::LogError> {
+        Ok(PositivesConfig {
+            image_topic: self.image_topic.clone(),
+            wheel_topic: self.wheel_topic.clone(),
+            laser_topic: self.laser_topic.clone(),
+            speed: self.speed,
+            window: self.window,
+            min_range: self.min_range,
+            sector_deg: parse_sector(&self.sector)?,
+            wheel_radius: self.wheel_radius,
+            wheel_joints: self.wheel_joints.clone(),
+            track_width: self.track_width,
+            tolerance: self.tolerance,
+            laser_window: self.laser_window,
+            ..PositivesConfig::default()
+        })
+    }
+}
+
 /// Runs the command: exit code 0 = all logs read, 1 = a log was broken (outputs kept).
 pub fn run(args: PositivesArgs) -> Result<ExitCode, crate::LogError> {
-    let no_topics = args.image_topic.is_none()
-        && args.wheel_topic.is_none()
-        && args.laser_topic.is_none()
+    let no_topics = args.rules.image_topic.is_none()
+        && args.rules.wheel_topic.is_none()
+        && args.rules.laser_topic.is_none()
         && !args.auto;
     if no_topics || args.out.is_none() && !args.dry_run {
         list(&args.logs)?;
@@ -85,21 +115,7 @@ pub fn run(args: PositivesArgs) -> Result<ExitCode, crate::LogError> {
         }
         return Ok(ExitCode::SUCCESS);
     }
-    let cfg = PositivesConfig {
-        image_topic: args.image_topic.clone(),
-        wheel_topic: args.wheel_topic.clone(),
-        laser_topic: args.laser_topic.clone(),
-        speed: args.speed,
-        window: args.window,
-        min_range: args.min_range,
-        sector_deg: parse_sector(&args.sector)?,
-        wheel_radius: args.wheel_radius,
-        wheel_joints: args.wheel_joints.clone(),
-        track_width: args.track_width,
-        tolerance: args.tolerance,
-        laser_window: args.laser_window,
-        ..PositivesConfig::default()
-    };
+    let cfg = args.rules.config()?;
     let show = !args.quiet && std::io::stderr().is_terminal();
     let mut last_pct = u64::MAX;
     let mut bar = |p: &Progress<'_>| {

@@ -1,6 +1,7 @@
 //! One module per `freespace` command: its arguments (clap) and the call into the library that
 //! does the work.
 
+pub mod adapt;
 pub mod annotate;
 pub mod eval;
 pub mod fleet;
