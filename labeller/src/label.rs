@@ -75,9 +75,12 @@ pub const DEFAULT_DEPTH_WITHOUT_PRIOR: &str = "pydnet_indoor";
 /// The float semantic prior, the default on CPUs where int8 does not pay (see [`int8_is_fast`]).
 pub const FLOAT_SEMANTIC_PRIOR: &str = "deeplabv3_ade20k";
 
-/// Whether int8 models are the default here: on x86-64 only with VNNI (AVX-512 VNNI or
-/// AVX-VNNI), where ONNX Runtime's u8×s8 kernels are fast and exact; without it they are
-/// slower and can saturate. `FREESPACE_INT8=0` or `1` overrides the detection.
+/// Whether int8 models are the default here: on x86-64 with VNNI (AVX-512 VNNI or AVX-VNNI),
+/// where ONNX Runtime's u8×s8 kernels are fast and exact, and with AVX2 alone, where they can
+/// saturate: there the depth model is the 7-bit AVX2 twin (`pydnet_indoor_int7`, exact on the
+/// u8×s8 kernels) and 8-bit models run on exact u8×u8 kernels
+/// ([`crate::runtime::int8_saturates`]; docs/performance.md, "int8 without VNNI").
+/// `FREESPACE_INT8=0` or `1` overrides the detection.
 pub fn int8_is_fast() -> bool {
     match std::env::var("FREESPACE_INT8").as_deref() {
         Ok("0") => return false,
@@ -86,7 +89,9 @@ pub fn int8_is_fast() -> bool {
     }
     #[cfg(target_arch = "x86_64")]
     {
-        std::is_x86_feature_detected!("avx512vnni") || std::is_x86_feature_detected!("avxvnni")
+        std::is_x86_feature_detected!("avx512vnni")
+            || std::is_x86_feature_detected!("avxvnni")
+            || std::is_x86_feature_detected!("avx2")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {

@@ -50,20 +50,44 @@ use crate::label::{
 };
 use crate::models::{self, Manifest, Role};
 
-/// Depth folders, best first, for a labeller with or without a semantic prior.
-pub fn depth_preference(int8: bool, with_semantic_prior: bool) -> [&'static str; 3] {
-    if int8 && with_semantic_prior {
-        [
+/// The AVX2 twin of the default depth model: PyDNet++ with 7-bit weights, exact on the u8×s8
+/// kernels of x86 CPUs without VNNI (`models install` writes it; docs/performance.md, "int8
+/// without VNNI").
+pub const AVX2_DEPTH: &str = "pydnet_indoor_int7";
+
+/// Depth folders, best first, for a labeller with or without a semantic prior, on this CPU
+/// ([`depth_preference_on`] with [`crate::runtime::int8_saturates`]).
+pub fn depth_preference(int8: bool, with_semantic_prior: bool) -> [&'static str; 4] {
+    depth_preference_on(int8, with_semantic_prior, crate::runtime::int8_saturates())
+}
+
+/// Depth folders, best first; `saturating`: the CPU's u8×s8 kernels can saturate (x86 without
+/// VNNI), where the 7-bit twin is as fast as int8 there gets and the 8-bit one is not faster
+/// than float (NYU, `--jobs 1`: depth 403 ms u8×u8, 457 float, 196–209 7-bit).
+pub fn depth_preference_on(
+    int8: bool,
+    with_semantic_prior: bool,
+    saturating: bool,
+) -> [&'static str; 4] {
+    match (int8 && with_semantic_prior, saturating) {
+        (true, true) => [
+            AVX2_DEPTH,
             "pydnet_indoor_int8",
             "pydnet_indoor",
             "depth_anything_v2_small",
-        ]
-    } else {
-        [
+        ],
+        (true, false) => [
+            "pydnet_indoor_int8",
+            AVX2_DEPTH,
+            "pydnet_indoor",
+            "depth_anything_v2_small",
+        ],
+        (false, _) => [
             "pydnet_indoor",
             "pydnet_indoor_int8",
+            AVX2_DEPTH,
             "depth_anything_v2_small",
-        ]
+        ],
     }
 }
 
@@ -627,7 +651,11 @@ impl Policy {
             return Some(n);
         }
         let dir = self.models_dir.display();
-        if let Some(float) = n.strip_suffix("_int8").filter(|b| self.has(b)) {
+        if let Some(float) = n
+            .strip_suffix("_int8")
+            .or_else(|| n.strip_suffix("_int7"))
+            .filter(|b| self.has(b))
+        {
             notes.push(format!(
                 "{role} model '{n}' not found in {dir}: using its float model '{float}' (`freespace models import` writes the faster int8 one)"
             ));
@@ -670,7 +698,7 @@ impl Policy {
         config.features =
             self.available_one("features", config.features.take(), &[], None, &mut notes);
         if config.semantic_prior.is_none()
-            && config.depth.as_deref() == Some(DEFAULT_DEPTH)
+            && matches!(config.depth.as_deref(), Some(d) if d == DEFAULT_DEPTH || d == AVX2_DEPTH)
             && self.has(DEFAULT_DEPTH_WITHOUT_PRIOR)
         {
             notes.push(format!(
@@ -683,7 +711,7 @@ impl Policy {
                 || config.semantic_prior.as_deref() == Some(FLOAT_SEMANTIC_PRIOR))
         {
             notes.push(
-                "this CPU has no VNNI (or FREESPACE_INT8=0): the defaults are the float models"
+                "this CPU has no VNNI or AVX2 (or FREESPACE_INT8=0): the defaults are the float models"
                     .into(),
             );
         }
@@ -832,7 +860,7 @@ impl Policy {
             || (req.semantic_prior == ModelChoice::Default && prior.is_some());
         if !self.int8 && chose_default {
             notes.push(
-                "this CPU has no VNNI (or FREESPACE_INT8=0): the defaults are the float models"
+                "this CPU has no VNNI or AVX2 (or FREESPACE_INT8=0): the defaults are the float models"
                     .into(),
             );
         }

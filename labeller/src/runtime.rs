@@ -224,6 +224,7 @@ fn session_err(what: &str) -> impl Fn(String) -> RuntimeError + '_ {
 fn builder(
     config: &SessionConfig,
     what: &str,
+    precise_int8: bool,
 ) -> Result<ort::session::builder::SessionBuilder, RuntimeError> {
     let env = environment()?;
     let err = session_err(what);
@@ -242,7 +243,53 @@ fn builder(
     let b = b
         .with_intra_op_spinning(config.spinning)
         .map_err(|e| err(e.to_string()))?;
+    // Where the u8×s8 kernels can saturate, 8-bit weights run on exact u8×u8 kernels (ONNX
+    // Runtime converts them at load); float models and 7-bit weights are left as they are.
+    let b = if precise_int8 {
+        b.with_config_entry(PRECISE_INT8_KEY, "1")
+            .map_err(|e| err(e.to_string()))?
+    } else {
+        b
+    };
     Ok(b)
+}
+
+/// The session option that makes ONNX Runtime run 8-bit weights on u8×u8 kernels on x86 CPUs
+/// without VNNI (it converts int8 weights with a value outside -64..=64 to uint8 at load).
+pub const PRECISE_INT8_KEY: &str = "session.x64quantprecision";
+
+/// Whether ONNX Runtime's u8×s8 kernels can saturate on this CPU: x86-64 without AVX-512 VNNI
+/// or AVX-VNNI. There the kernels add two u8·s8 products in a saturating 16-bit sum
+/// (`vpmaddubsw`), which 8-bit weights overflow (2·255·127 > 32 767) and 7-bit weights do not
+/// (2·255·63 = 32 130). Every session sets [`PRECISE_INT8_KEY`] on such a CPU, and the
+/// labeller's AVX2 twins have 7-bit weights (`freespace_onnx::quantize::QuantizeOptions::AVX2`).
+pub fn int8_saturates() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        !(std::is_x86_feature_detected!("avx512vnni") || std::is_x86_feature_detected!("avxvnni"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// Commits a session with [`PRECISE_INT8_KEY`] where [`int8_saturates`], else without it; a
+/// model that ONNX Runtime cannot load with that option (1.32 fails on graphs whose int8 weights
+/// it would convert twice: "Attempt to replace the existing tensor", e.g. the tf2onnx DeepLab
+/// file with its int8 weights behind `DequantizeLinear`) is loaded without it, as before.
+fn commit(
+    config: &SessionConfig,
+    what: &str,
+    commit: impl Fn(ort::session::builder::SessionBuilder) -> ort::Result<Session>,
+) -> Result<Session, RuntimeError> {
+    let err = session_err(what);
+    if int8_saturates() {
+        if let Ok(s) = commit(builder(config, what, true)?) {
+            return Ok(s);
+        }
+    }
+    commit(builder(config, what, false)?).map_err(|e| err(e.to_string()))
 }
 
 /// Creates a session for the ONNX file at `path`.
@@ -251,17 +298,12 @@ pub fn session_from_file(path: &Path, config: &SessionConfig) -> Result<Session,
         return Err(RuntimeError::ModelMissing(path.to_path_buf()));
     }
     let what = path.display().to_string();
-    let mut b = builder(config, &what)?;
-    b.commit_from_file(path)
-        .map_err(|e| session_err(&what)(e.to_string()))
+    commit(config, &what, |mut b| b.commit_from_file(path))
 }
 
 /// Creates a session for an in-memory ONNX model (e.g. a generated fixture).
 pub fn session_from_bytes(bytes: &[u8], config: &SessionConfig) -> Result<Session, RuntimeError> {
-    let what = "an in-memory model";
-    let mut b = builder(config, what)?;
-    b.commit_from_memory(bytes)
-        .map_err(|e| session_err(what)(e.to_string()))
+    commit(config, "an in-memory model", |mut b| b.commit_from_memory(bytes))
 }
 
 /// Writes the graph ONNX Runtime makes of `bytes` with its basic (level-1) optimisations —
@@ -276,7 +318,7 @@ pub fn write_basic_optimized(bytes: &[u8], out: &Path) -> Result<(), RuntimeErro
         optimize: false,
         spinning: true,
     };
-    let b = builder(&config, &what)?;
+    let b = builder(&config, &what, false)?;
     let mut b = b
         .with_optimized_model_path(out)
         .map_err(|e| err(e.to_string()))?;

@@ -23,7 +23,9 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
-use super::quantize::{procedural_scenes, quantize_folder, QuantizeError, QuantizeFolderError};
+use super::quantize::{
+    procedural_scenes, quantize_folder_with, QuantizeError, QuantizeFolderError, QuantizeOptions,
+};
 use super::rewrite::{fold_space_to_batch_convs, strip_output_resize};
 use crate::{OnnxError, OnnxModel};
 use freespace_labeller::models::manifest::{is_model_folder, presets, ManifestError};
@@ -107,6 +109,13 @@ pub fn apply_edits(folder: &str, m: &mut OnnxModel) -> Result<Vec<String>, OnnxE
 /// Model folders that get an `<folder>_int8` twin (the default labeller's models).
 pub const QUANTIZED: [&str; 2] = ["pydnet_indoor", "deeplabv3_ade20k"];
 
+/// Model folders that also get an `<folder>_int7` twin, with 7-bit weights
+/// ([`QuantizeOptions::AVX2`]): the depth model the labeller uses on x86 CPUs without VNNI,
+/// where the 8-bit twin would saturate ONNX Runtime's u8×s8 kernels (the prior's 8-bit twin
+/// runs there on exact u8×u8 kernels instead: its 7-bit twin cost 0.015 mean IoU on hospital,
+/// docs/performance.md, "int8 without VNNI").
+pub const QUANTIZED_AVX2: [&str; 1] = ["pydnet_indoor"];
+
 /// Procedural scenes the int8 twins are calibrated on (seeds `0..16`).
 pub const CALIBRATION_SCENES: usize = 16;
 
@@ -115,24 +124,37 @@ pub fn int8_name(folder: &str) -> String {
     format!("{folder}_int8")
 }
 
-/// Quantises `models_dir/folder` into its int8 twin unless the twin is newer than the float
-/// model; returns the lines to print.
-fn quantize_twin(models_dir: &Path, folder: &str) -> Result<Vec<String>, ImportError> {
+/// The 7-bit (AVX2) twin's folder name of model folder `folder`.
+pub fn int7_name(folder: &str) -> String {
+    format!("{folder}_int7")
+}
+
+/// Quantises `models_dir/folder` into its int8 twin (`avx2`: its 7-bit twin) unless the twin
+/// is newer than the float model; returns the lines to print.
+fn quantize_twin(models_dir: &Path, folder: &str, avx2: bool) -> Result<Vec<String>, ImportError> {
     let src = models_dir.join(folder);
-    let name = int8_name(folder);
+    let (name, opts, what) = if avx2 {
+        (
+            int7_name(folder),
+            QuantizeOptions::AVX2,
+            "int8, 7-bit weights",
+        )
+    } else {
+        (int8_name(folder), QuantizeOptions::VNNI, "int8")
+    };
     let dst = models_dir.join(&name);
     let fresh =
         as_new_as(&dst.join("model.onnx"), &src.join("model.onnx")) && is_model_folder(&dst);
     if fresh {
         return Ok(vec![format!(
-            "  {name}: {} (int8, up to date)",
+            "  {name}: {} ({what}, up to date)",
             dst.display()
         )]);
     }
     let scenes = procedural_scenes(CALIBRATION_SCENES);
-    match quantize_folder(&src, &dst, &name, &scenes, "procedural indoor scenes") {
+    match quantize_folder_with(&src, &dst, &name, &scenes, "procedural indoor scenes", &opts) {
         Ok(st) => Ok(vec![format!(
-            "  {name}: {} (int8: {} Conv, {} other ops, {} activations; calibrated on {} procedural scenes)",
+            "  {name}: {} ({what}: {} Conv, {} other ops, {} activations; calibrated on {} procedural scenes)",
             dst.display(),
             st.convs,
             st.other_ops,
@@ -217,7 +239,10 @@ pub fn import_shared(from: &Path, models_dir: &Path) -> Result<Vec<String>, Impo
             manifest.role.as_str()
         ));
         if QUANTIZED.contains(&folder) {
-            lines.extend(quantize_twin(models_dir, folder)?);
+            lines.extend(quantize_twin(models_dir, folder, false)?);
+        }
+        if QUANTIZED_AVX2.contains(&folder) {
+            lines.extend(quantize_twin(models_dir, folder, true)?);
         }
         if folder == "deeplabv3_ade20k" {
             let fdir = models_dir.join("deeplabv3_ade20k_features");

@@ -82,6 +82,45 @@ pub struct QuantizeStats {
     pub images: usize,
 }
 
+/// How [`quantize_with`] quantises: the weight range and the convolutions kept float.
+///
+/// ONNX Runtime's u8×s8 kernels for x86 CPUs without VNNI (AVX2, AVX-512 without VNNI) add two
+/// u8·s8 products in a saturating 16-bit sum (`vpmaddubsw`) before widening to 32 bits: with
+/// 8-bit weights a pair reaches 2·255·127 = 64 770 and saturates at 32 767. With weights of at
+/// most 63 in magnitude (7 bits, ONNX Runtime's "reduce range") a pair stays within
+/// 2·255·63 = 32 130, so those kernels are exact ([`QuantizeOptions::AVX2`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct QuantizeOptions {
+    /// Largest weight code in magnitude: 127 (8 bits) or 63 (7 bits); 1..=127.
+    pub weight_max: u8,
+    /// The first this many quantisable convolutions (graph order) stay float.
+    pub float_first: usize,
+    /// The last this many quantisable convolutions stay float.
+    pub float_last: usize,
+}
+
+impl QuantizeOptions {
+    /// For CPUs with VNNI (exact u8×s8 dot products): 8-bit weights, every convolution int8.
+    pub const VNNI: Self = Self {
+        weight_max: 127,
+        float_first: 0,
+        float_last: 0,
+    };
+    /// For x86 CPUs without VNNI: 7-bit weights, so that the u8×s8 kernels' 16-bit pair sums
+    /// cannot saturate (see the type's documentation).
+    pub const AVX2: Self = Self {
+        weight_max: 63,
+        float_first: 0,
+        float_last: 0,
+    };
+}
+
+impl Default for QuantizeOptions {
+    fn default() -> Self {
+        Self::VNNI
+    }
+}
+
 /// Operators besides `Conv` that ONNX Runtime runs in int8 when their inputs and outputs are
 /// quantised.
 const INT8_OPS: [&str; 5] = [
@@ -186,7 +225,7 @@ fn clamp_of(m: &OnnxModel, n: &NodeProto) -> Option<(f32, f32)> {
     }
 }
 
-fn plan(m: &OnnxModel) -> Plan {
+fn plan(m: &OnnxModel, opts: &QuantizeOptions) -> Plan {
     let g = m.graph();
     let types = value_types(m);
     let inits: HashSet<&str> = g.initializer.iter().map(|t| t.name.as_str()).collect();
@@ -234,6 +273,25 @@ fn plan(m: &OnnxModel) -> Plan {
             }
         }
     }
+    // The convolutions kept float: their activations are not folded and, unless another
+    // quantised operator reads or writes them, their tensors get no Q/DQ pair.
+    let n_convs = p.convs.len();
+    let float_convs: HashSet<usize> = p
+        .convs
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| *k < opts.float_first || *k + opts.float_last >= n_convs)
+        .map(|(_, &c)| c)
+        .collect();
+    p.convs.retain(|c| !float_convs.contains(c));
+    p.folds.retain(|(c, a)| {
+        let keep = !float_convs.contains(c);
+        if !keep {
+            folded_away.remove(a);
+            out_name.remove(c);
+        }
+        keep
+    });
     let mut wanted: HashSet<String> = HashSet::new();
     let conv_set: HashSet<usize> = p.convs.iter().copied().collect();
     for (i, n) in g.node.iter().enumerate() {
@@ -381,6 +439,12 @@ pub fn activation_params(lo: f32, hi: f32) -> (f32, u8) {
 
 /// Symmetric int8 weights per output channel (axis 0): `(values, scales)`.
 pub fn quantize_weights(w: &[f32], out_channels: usize) -> (Vec<i8>, Vec<f32>) {
+    quantize_weights_max(w, out_channels, 127)
+}
+
+/// [`quantize_weights`] with codes in `-max..=max` (`max` 1..=127; 63 for 7-bit weights).
+pub fn quantize_weights_max(w: &[f32], out_channels: usize, max: u8) -> (Vec<i8>, Vec<f32>) {
+    let max = f32::from(max.clamp(1, 127));
     let per = w.len().checked_div(out_channels).unwrap_or(0);
     let mut q = Vec::with_capacity(w.len());
     let mut scales = Vec::with_capacity(out_channels);
@@ -388,15 +452,12 @@ pub fn quantize_weights(w: &[f32], out_channels: usize) -> (Vec<i8>, Vec<f32>) {
         let ch = &w[c * per..(c + 1) * per];
         let m = ch.iter().fold(0f32, |m, v| m.max(v.abs()));
         let s = if m > 0.0 && m.is_finite() {
-            m / 127.0
+            m / max
         } else {
             1.0
         };
         scales.push(s);
-        q.extend(
-            ch.iter()
-                .map(|v| (v / s).round().clamp(-127.0, 127.0) as i8),
-        );
+        q.extend(ch.iter().map(|v| (v / s).round().clamp(-max, max) as i8));
     }
     (q, scales)
 }
@@ -425,11 +486,22 @@ fn qdq_node(op: &str, inputs: [&str; 3], output: &str, axis: Option<i64>) -> Nod
 }
 
 /// Quantises `m` (already basic-optimised, see [`quantize_file`]) with activation ranges from
-/// running it on `inputs` (tensors laid out for graph input `input`).
+/// running it on `inputs` (tensors laid out for graph input `input`), for VNNI CPUs
+/// ([`QuantizeOptions::VNNI`]).
 pub fn quantize(
     m: &mut OnnxModel,
     input: &str,
     inputs: &mut dyn Iterator<Item = ([usize; 4], Vec<f32>)>,
+) -> Result<QuantizeStats, QuantizeError> {
+    quantize_with(m, input, inputs, &QuantizeOptions::VNNI)
+}
+
+/// [`quantize`] with the weight range and float layers of `opts`.
+pub fn quantize_with(
+    m: &mut OnnxModel,
+    input: &str,
+    inputs: &mut dyn Iterator<Item = ([usize; 4], Vec<f32>)>,
+    opts: &QuantizeOptions,
 ) -> Result<QuantizeStats, QuantizeError> {
     if m.opset() < 13 {
         return Err(QuantizeError::Opset(m.opset()));
@@ -446,7 +518,7 @@ pub fn quantize(
     if quantized > 0 {
         return Err(QuantizeError::AlreadyQuantized(quantized));
     }
-    let p = plan(m);
+    let p = plan(m, opts);
     if p.convs.is_empty() {
         return Err(QuantizeError::NothingToQuantize);
     }
@@ -497,7 +569,7 @@ pub fn quantize(
         if oc == 0 || w.len() % oc != 0 {
             continue;
         }
-        let (q, sw) = quantize_weights(&w, oc);
+        let (q, sw) = quantize_weights_max(&w, oc, opts.weight_max);
         let base = format!("{y}__w");
         new_inits.push(int_tensor(
             &format!("{base}_q"),
@@ -636,12 +708,13 @@ pub fn quantize(
 
 /// Basic-optimises `src` with ONNX Runtime (scratch file `scratch`, removed afterwards), then
 /// quantises it with ranges from `images` preprocessed as `spec` says (the input size the
-/// labeller uses).
+/// labeller uses), with `opts`.
 pub fn quantize_file(
     src: &Path,
     scratch: &Path,
     spec: &InputSpec,
     images: &[RgbImage],
+    opts: &QuantizeOptions,
 ) -> Result<(OnnxModel, QuantizeStats), QuantizeError> {
     if images.is_empty() {
         return Err(QuantizeError::NoCalibration);
@@ -661,7 +734,7 @@ pub fn quantize_file(
             preprocess::to_tensor(im, spec, &plan),
         )
     });
-    let stats = quantize(&mut m, &spec.name, &mut it)?;
+    let stats = quantize_with(&mut m, &spec.name, &mut it, opts)?;
     Ok((m, stats))
 }
 
@@ -758,13 +831,33 @@ impl Calibration {
 
 /// Quantises the model in folder `src_dir` into `dst_dir` (`model.onnx` + a manifest naming
 /// it `name`, its description saying how it was calibrated: `calibration` describes `images`).
-/// Returns the statistics.
+/// Returns the statistics. For VNNI CPUs ([`QuantizeOptions::VNNI`]).
 pub fn quantize_folder(
     src_dir: &Path,
     dst_dir: &Path,
     name: &str,
     images: &[RgbImage],
     calibration: &str,
+) -> Result<QuantizeStats, QuantizeFolderError> {
+    quantize_folder_with(
+        src_dir,
+        dst_dir,
+        name,
+        images,
+        calibration,
+        &QuantizeOptions::VNNI,
+    )
+}
+
+/// [`quantize_folder`] with `opts` (the manifest's description names the weight bits and
+/// the float convolutions).
+pub fn quantize_folder_with(
+    src_dir: &Path,
+    dst_dir: &Path,
+    name: &str,
+    images: &[RgbImage],
+    calibration: &str,
+    opts: &QuantizeOptions,
 ) -> Result<QuantizeStats, QuantizeFolderError> {
     use freespace_labeller::models::manifest::Manifest;
     let mut manifest = Manifest::load(src_dir)?;
@@ -775,7 +868,7 @@ pub fn quantize_folder(
     })?;
     let scratch = dst_dir.join(".basic-optimized.onnx");
     let dst = dst_dir.join("model.onnx");
-    let (m, stats) = quantize_file(&src, &scratch, &manifest.input, images)?;
+    let (m, stats) = quantize_file(&src, &scratch, &manifest.input, images, opts)?;
     let _ = std::fs::remove_file(&dst);
     m.save(&dst).map_err(QuantizeError::from)?;
     manifest.file = "model.onnx".into();
@@ -786,8 +879,17 @@ pub fn quantize_folder(
         .next()
         .unwrap_or_default()
         .to_string();
+    let bits = if opts.weight_max <= 63 { 7 } else { 8 };
+    let float = if opts.float_first + opts.float_last > 0 {
+        format!(
+            ", first {} and last {} Conv float",
+            opts.float_first, opts.float_last
+        )
+    } else {
+        String::new()
+    };
     manifest.description = format!(
-        "{base} [int8: QDQ, per-channel int8 weights of {} Conv, uint8 activations (min/max over {} {calibration}); `freespace models quantize`]",
+        "{base} [int8: QDQ, per-channel {bits}-bit weights of {} Conv{float}, uint8 activations (min/max over {} {calibration}); `freespace models quantize`]",
         stats.convs, stats.images
     );
     manifest.save(dst_dir)?;

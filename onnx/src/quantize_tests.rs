@@ -2,7 +2,7 @@
 //! AveragePool) and of its errors.
 
 use super::quantize::{
-    activation_params, quantize, quantize_folder, quantize_weights, QuantizeError,
+    activation_params, quantize, quantize_folder, quantize_weights, QuantizeError, QuantizeOptions,
 };
 use super::*;
 use crate::builder::{Attr, GraphBuilder};
@@ -179,14 +179,12 @@ fn quantised_model_matches_float_within_a_few_steps() {
         q.initializer("image__zp").and_then(tensor_small_ints),
         Some(vec![0])
     );
-    // On images not used for calibration the outputs stay within a few quantisation steps —
-    // where the policy runs int8 (VNNI): without VNNI ONNX Runtime's AVX2 u8×s8 kernel
-    // saturates its int16 pair sums (measured here: max error 0.35 for a range of 2.5).
-    let vnni = freespace_labeller::label::int8_is_fast();
-    if !vnni {
-        eprintln!("SKIP quantised_model_matches_float_within_a_few_steps (accuracy part): this CPU has no VNNI, where int8 models are not used (FREESPACE_INT8=1 forces them)");
-    }
-    for test in images(3, 900).into_iter().filter(|_| vnni) {
+    // On images not used for calibration the outputs stay within a few quantisation steps,
+    // on every CPU: with VNNI the u8×s8 kernels are exact; without it (AVX2) every freespace
+    // session runs 8-bit weights on u8×u8 kernels (`runtime::int8_saturates`; without that
+    // option the AVX2 u8×s8 kernel saturated its int16 pair sums here: max error 0.35 for a
+    // range of 2.5).
+    for test in images(3, 900) {
         let (a, b) = (run(&float, &test), run(&q, &test));
         assert_eq!(a.len(), b.len());
         let range = a.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -275,4 +273,209 @@ fn quantize_folder_writes_a_loadable_model_and_manifest() {
     let e =
         quantize_folder(&tmp.path().join("nope"), &dst, "x", &scenes, "x").expect_err("missing");
     assert!(e.to_string().contains("nope"), "{e}");
+}
+
+#[test]
+fn avx2_weights_fit_seven_bits() {
+    let w = [0.6, -1.0, 0.25, 2.0, 0.8, -0.5];
+    let (q, s) = quantize::quantize_weights_max(&w, 2, 63);
+    assert!((s[0] - 1.0 / 63.0).abs() < 1e-9 && (s[1] - 2.0 / 63.0).abs() < 1e-9);
+    assert_eq!(q, [38, -63, 16, 63, 25, -16]);
+    // No weight code of the AVX2 options leaves -63..=63, so two u8·s8 products stay within a
+    // 16-bit sum: 2 · 255 · 63 = 32 130 ≤ 32 767.
+    let (q, _) =
+        quantize::quantize_weights_max(&noise(7, 4 * 999), 4, QuantizeOptions::AVX2.weight_max);
+    assert!(q.iter().all(|v| (-63..=63).contains(v)));
+    assert!(q.iter().any(|v| v.abs() == 63));
+    assert!(2 * 255 * i32::from(QuantizeOptions::AVX2.weight_max) <= i32::from(i16::MAX));
+}
+
+/// `image [1,3,H,W]` (bright: uint8 codes near 255) → Conv 3×3 (16, positive weights) → Relu →
+/// Conv 3×3 (8, positive weights) → `mid`, Relu → Conv 1×1 (2) → `out`: every product of the
+/// two 3×3 convolutions is large and of one sign, so a u8×s8 kernel that adds two products in
+/// a saturating 16-bit sum gets them wrong with 8-bit weights (2·255·127 > 32 767).
+fn saturating_cnn() -> OnnxModel {
+    let mut g = GraphBuilder::new("saturating_cnn", 13);
+    g.input("image", FLOAT, &nchw(3));
+    let pos = |seed, n| -> Vec<f32> { noise(seed, n).iter().map(|v| 0.75 + 0.25 * v).collect() };
+    let w1 = g.init_f32("w1", &[16, 3, 3, 3], &pos(11, 16 * 27));
+    let c1 = g.op(
+        "Conv",
+        &["image", &w1],
+        vec![
+            ("kernel_shape", Attr::Ints(vec![3, 3])),
+            ("pads", Attr::Ints(vec![1, 1, 1, 1])),
+        ],
+    );
+    let r1 = g.op("Relu", &[&c1], vec![]);
+    let w2 = g.init_f32("w2", &[8, 16, 3, 3], &pos(12, 8 * 144));
+    let b2 = g.init_f32("b2", &[8], &noise(13, 8));
+    g.node(
+        "Conv",
+        &[&r1, &w2, &b2],
+        &["mid"],
+        vec![
+            ("kernel_shape", Attr::Ints(vec![3, 3])),
+            ("pads", Attr::Ints(vec![1, 1, 1, 1])),
+        ],
+    );
+    let r2 = g.op("Relu", &["mid"], vec![]);
+    let w3 = g.init_f32("w3", &[2, 8, 1, 1], &noise(14, 16));
+    g.node(
+        "Conv",
+        &[&r2, &w3],
+        &["out"],
+        vec![("kernel_shape", Attr::Ints(vec![1, 1]))],
+    );
+    g.output("mid", FLOAT, &nchw(8));
+    g.output("out", FLOAT, &nchw(2));
+    g.build()
+}
+
+/// Bright seeded images (values in `[0.8, 1]`), 16×12.
+fn bright(n: usize, seed: u64) -> Vec<([usize; 4], Vec<f32>)> {
+    images(n, seed)
+        .into_iter()
+        .map(|(s, v)| (s, v.into_iter().map(|x| 0.8 + 0.2 * x).collect()))
+        .collect()
+}
+
+/// Outputs `mid` and `out` of `model` on `data`, with a session that sets ONNX Runtime's
+/// u8×u8 precision option (`precise`) or not, whatever the CPU.
+fn run_layers(model: &OnnxModel, data: &([usize; 4], Vec<f32>), precise: bool) -> [Vec<f32>; 2] {
+    let env = freespace_labeller::runtime::environment().expect("runtime");
+    let b = ort::session::Session::builder(env)
+        .expect("builder")
+        .with_intra_threads(1)
+        .expect("threads");
+    let mut b = if precise {
+        b.with_config_entry(freespace_labeller::runtime::PRECISE_INT8_KEY, "1")
+            .expect("option")
+    } else {
+        b
+    };
+    let mut s = b.commit_from_memory(&model.to_bytes()).expect("session");
+    let t = ort::value::Tensor::from_array((data.0, data.1.clone().into_boxed_slice()))
+        .expect("tensor");
+    let outs = s.run(ort::inputs!["image" => t]).expect("run");
+    ["mid", "out"].map(|name| {
+        outs[name]
+            .try_extract_tensor::<f32>()
+            .expect("f32")
+            .1
+            .to_vec()
+    })
+}
+
+/// Largest absolute difference, and the largest magnitude of `a`.
+fn max_err(a: &[f32], b: &[f32]) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let err = a.iter().zip(b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+    (err, a.iter().fold(0f32, |m, v| m.max(v.abs())))
+}
+
+/// Per layer (the 3×3 convolution `mid`, then `out`), the AVX2 twin (7-bit weights) stays within
+/// a few quantisation steps of the float model on every CPU and without any session option; the
+/// 8-bit twin does too where the kernels are exact (VNNI, or x86 without VNNI with the u8×u8
+/// option every freespace session sets there). Where the u8×s8 kernels saturate, the 8-bit
+/// twin without that option is far off — what the AVX2 twin and the option are for.
+#[test]
+fn avx2_twin_matches_float_layer_by_layer_without_saturating() {
+    if !available_or_skip("avx2_twin_matches_float_layer_by_layer_without_saturating") {
+        return;
+    }
+    let float = saturating_cnn();
+    let cal = bright(8, 300);
+    let mut avx2 = float.clone();
+    let st = quantize::quantize_with(
+        &mut avx2,
+        "image",
+        &mut cal.clone().into_iter(),
+        &QuantizeOptions::AVX2,
+    )
+    .expect("avx2");
+    assert_eq!(st.convs, 3);
+    let mut vnni = float.clone();
+    quantize(&mut vnni, "image", &mut cal.into_iter()).expect("vnni");
+    // The 7-bit twin's weight codes stay in -63..=63.
+    for t in &avx2.graph().initializer {
+        if t.name.ends_with("__w_q") {
+            assert!(
+                t.raw_data.iter().all(|&b| (-63..=63).contains(&(b as i8))),
+                "{}",
+                t.name
+            );
+        }
+    }
+    let saturating = freespace_labeller::runtime::int8_saturates();
+    let mut worst_unprotected = 0f32;
+    for test in bright(3, 900) {
+        let f = run_layers(&float, &test, false);
+        for (layer, a) in ["mid", "out"].iter().zip(&f) {
+            assert!(
+                a.iter().fold(0f32, |m, v| m.max(v.abs())) > 1.0,
+                "degenerate {layer}"
+            );
+        }
+        for (what, model, precise) in [
+            ("7-bit", &avx2, false),
+            ("7-bit, u8×u8 option", &avx2, true),
+            ("8-bit, u8×u8 option", &vnni, true),
+        ] {
+            let q = run_layers(model, &test, precise);
+            for ((layer, a), b) in ["mid", "out"].iter().zip(&f).zip(&q) {
+                let (err, range) = max_err(a, b);
+                assert!(
+                    err < 0.03 * range,
+                    "{what} {layer}: max error {err} for range {range}"
+                );
+            }
+        }
+        let q = run_layers(&vnni, &test, false);
+        let (err, range) = max_err(&f[0], &q[0]);
+        if !saturating {
+            assert!(
+                err < 0.03 * range,
+                "8-bit mid on a VNNI CPU: max error {err} for range {range}"
+            );
+        }
+        worst_unprotected = worst_unprotected.max(err / range);
+    }
+    eprintln!("8-bit twin without the u8×u8 option: worst relative error of mid {worst_unprotected:.3} (CPU {} saturate)", if saturating { "can" } else { "cannot" });
+    if saturating {
+        assert!(
+            worst_unprotected > 0.1,
+            "the fixture no longer shows the saturation ({worst_unprotected})"
+        );
+    }
+}
+
+#[test]
+fn float_first_and_last_keep_those_convolutions_float() {
+    if !available_or_skip("float_first_and_last_keep_those_convolutions_float") {
+        return;
+    }
+    let mut q = small_cnn(13);
+    let opts = QuantizeOptions {
+        float_first: 1,
+        float_last: 1,
+        ..QuantizeOptions::AVX2
+    };
+    let st = quantize::quantize_with(&mut q, "image", &mut images(4, 100).into_iter(), &opts)
+        .expect("quantize");
+    assert_eq!(st.convs, 1, "only the middle convolution");
+    assert_eq!(
+        st.folded_activations, 1,
+        "the Clip after it; the first conv's Relu stays"
+    );
+    assert_eq!(count(&q, "Relu"), 1);
+    // The first and last convolutions still read their float weights.
+    assert!(q.initializer("w1").is_some() && q.initializer("w3").is_some());
+    assert!(q.initializer("w2").is_none());
+    // The graph input feeds only the float first convolution: no Q/DQ pair on it.
+    assert!(q.initializer("image__scale").is_none());
+    let test = &images(1, 900)[0];
+    let (a, b) = (run(&small_cnn(13), test), run(&q, test));
+    let (err, range) = max_err(&a, &b);
+    assert!(err < 0.05 * range, "max error {err} for range {range}");
 }

@@ -338,11 +338,12 @@ fn shared_deeplab_import_keeps_floor_iou() {
     );
     assert!(count >= 4);
     assert!((mo - mn).abs() < 0.01, "IoU {mo:.4} -> {mn:.4}");
-    // int8 is used only where it pays and is exact (VNNI); without VNNI the AVX2 u8×s8 kernel
-    // saturates (measured on an AMD EPYC without VNNI: 0.681 vs 0.798).
+    // int8 is used only where it pays and is exact: VNNI, or AVX2 where every session runs
+    // 8-bit weights on u8×u8 kernels (`runtime::int8_saturates`; without that option the AVX2
+    // u8×s8 kernel saturated, measured on an AMD EPYC without VNNI: 0.681 vs 0.798).
     if freespace_labeller::label::int8_is_fast() {
         assert!((mn - mi).abs() < 0.02, "int8 IoU {mi:.4} vs float {mn:.4}");
     } else {
-        eprintln!("SKIP shared_deeplab_import_keeps_floor_iou (int8 part): no VNNI on this CPU, where int8 models are not used (FREESPACE_INT8=1 forces them)");
+        eprintln!("SKIP shared_deeplab_import_keeps_floor_iou (int8 part): int8 models are not used on this CPU (FREESPACE_INT8=1 forces them)");
     }
 }
