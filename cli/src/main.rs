@@ -6,7 +6,7 @@ mod cmd;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
-use cmd::{adapt, annotate, eval, fleet, label, merge, models, onnx, positives, predict, self_train, serve, train};
+use cmd::{adapt, annotate, eval, fleet, label, merge, models, onnx, positives, predict, self_train, serve, sim_drive, train};
 
 #[derive(Parser)]
 #[command(
@@ -47,6 +47,9 @@ enum Command {
     /// teacher labels, a student by the deployed recipe, scored against the installed
     /// segmenter on held-out frames and installed if not worse (resumable; HTML report).
     Adapt(adapt::AdaptArgs),
+    /// Write a simulated drive through a building as a ROS 2 MCAP (RGB, optional depth,
+    /// CameraInfo, exact free-space masks, odometry, laser) with the rules' ground truth.
+    SimDrive(sim_drive::SimDriveArgs),
     /// HTTP server: POST /segment, the browser demo, /healthz, /readyz, /metrics.
     Serve(serve::ServeArgs),
     /// ROS 2 node (no ROS installation needed): camera images in, free-space masks, probability,
@@ -108,6 +111,7 @@ fn main() -> Result<()> {
         Command::Train(a) => train::run(a),
         Command::SelfTrain(a) => self_train::run(a),
         Command::Adapt(a) => adapt::run(a),
+        Command::SimDrive(a) => sim_drive::run(a),
         Command::Serve(a) => serve::run(a).context("freespace serve"),
         Command::Ros2(a) => freespace_ros2::cli::run(a).context("freespace ros2"),
         Command::Models { command } => models::run(command),

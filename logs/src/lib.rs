@@ -33,6 +33,7 @@ pub mod output;
 pub mod ros1cdr;
 pub mod rules;
 pub mod scan;
+pub mod sim_drive;
 pub mod source;
 pub mod topics;
 

@@ -121,6 +121,18 @@ impl McapOut {
         Ok(())
     }
 
+    /// Writes a metadata record (`name` and its key/value pairs).
+    pub fn metadata(&mut self, name: &str, entries: BTreeMap<String, String>) -> Result<()> {
+        let path = self.path.clone();
+        let m = mcap::records::Metadata {
+            name: name.to_string(),
+            metadata: entries,
+        };
+        self.writer()?
+            .write_metadata(&m)
+            .map_err(|e| mcap_err(&path, e))
+    }
+
     /// Writes the summary section and closes the file.
     pub fn finish(mut self) -> Result<()> {
         let path = self.path.clone();

@@ -13,6 +13,7 @@ pub mod positives;
 pub mod predict;
 pub mod self_train;
 pub mod serve;
+pub mod sim_drive;
 pub mod train;
 
 use std::path::PathBuf;
