@@ -667,7 +667,7 @@ fn html(p: &Value, photos: &Path, teacher: &Path, work: &Work, with_installed: b
             cols.push(("installed", work.p("score/installed")));
         }
         for (k, dir) in cols {
-            let iou = if k == "teacher" { String::new() } else { format!(" IoU {}", f(&s[k]["per_frame"][*stem])) };
+            let iou = if k == "teacher" { String::new() } else { format!(" (IoU vs teacher {})", f(&s[k]["per_frame"][*stem])) };
             if let Some(uri) = thumb(&photo, &dir.join(format!("{stem}.png"))) {
                 let _ = write!(h, "<figure><img src=\"{uri}\"><figcaption>{} {k}{iou}</figcaption></figure>", esc(stem));
             }
