@@ -1196,6 +1196,75 @@ mod tests {
         assert!(checked > 100, "{checked}");
     }
 
+    /// Entry distance of a 2-D ray into a placement's footprint (slabs in its local frame).
+    fn ray_rect(p: &Placement, ox: f64, oz: f64, dx: f64, dz: f64) -> Option<f64> {
+        let (s, c) = (p.yaw as f64).sin_cos();
+        let (rx, rz) = (ox - p.x as f64, oz - p.z as f64);
+        let (lox, loz) = (rx * c + rz * s, -rx * s + rz * c);
+        let (ldx, ldz) = (dx * c + dz * s, -dx * s + dz * c);
+        let (mut tn, mut tf) = (f64::NEG_INFINITY, f64::INFINITY);
+        for (o, d, h) in [(lox, ldx, p.width as f64 / 2.0), (loz, ldz, p.depth as f64 / 2.0)] {
+            if d.abs() < 1e-12 {
+                if o.abs() > h {
+                    return None;
+                }
+                continue;
+            }
+            let (a, b) = ((-h - o) / d, (h - o) / d);
+            tn = tn.max(a.min(b));
+            tf = tf.min(a.max(b));
+        }
+        (tn <= tf && tn > 0.0).then_some(tn)
+    }
+
+    #[test]
+    fn laser_ranges_agree_with_an_independent_2d_model() {
+        // Walls and footprints in 2-D (everything but tables stands higher than the laser);
+        // beams that cross a table's footprint first (its legs) are left out.
+        let mut checked = 0;
+        for seed in [0u64, 7] {
+            let d = Drive::new(&small(seed, 120.0));
+            let [x0, x1, z0, z1] = d.building().walls().map(|v| v as f64);
+            for i in (0..d.scan_count()).step_by(7) {
+                let s = d.scan(i).unwrap();
+                let (ox, oz) = (-s.pose.y, s.pose.x);
+                for j in (0..LASER_BEAMS).step_by(3) {
+                    let a = s.pose.yaw + beam_angle(j);
+                    let (dx, dz) = (-a.sin(), a.cos());
+                    let mut want = f64::INFINITY;
+                    for (o, dd, lo, hi) in [(ox, dx, x0, x1), (oz, dz, z0, z1)] {
+                        if dd > 1e-12 {
+                            want = want.min((hi - o) / dd);
+                        } else if dd < -1e-12 {
+                            want = want.min((lo - o) / dd);
+                        }
+                    }
+                    let mut table = f64::INFINITY;
+                    for f in d.furniture() {
+                        if let Some(t) = ray_rect(f, ox, oz, dx, dz) {
+                            if f.kind == Furniture::Table {
+                                table = table.min(t);
+                            } else {
+                                want = want.min(t);
+                            }
+                        }
+                    }
+                    if table < want + 0.01 {
+                        continue;
+                    }
+                    let r = s.ranges[j];
+                    if want > LASER_RANGE_MAX_M as f64 {
+                        assert_eq!(r, f32::INFINITY, "seed {seed} scan {i} beam {j}");
+                    } else {
+                        assert!((r as f64 - want).abs() < 2e-3, "seed {seed} scan {i} beam {j}: {r} vs {want}");
+                    }
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 20_000, "{checked}");
+    }
+
     #[test]
     fn bad_parameters_are_clamped() {
         let p = DriveParams {
