@@ -56,7 +56,7 @@ use crate::image::Intrinsics;
 use crate::rng::Rng;
 use crate::scene::{Appearance, Building, Furniture, Placement, Scene, SceneParams, View};
 
-/// Longest drive, seconds; longer requests are clamped (the plan keeps about 10 bytes per
+/// Longest drive, seconds; longer requests are clamped (the plan keeps about 5 bytes per
 /// millisecond while it is made).
 pub const MAX_DURATION_S: f64 = 1800.0;
 /// Stamp of the drive's time 0: 2026-01-01T00:00:00Z, in nanoseconds since the Unix epoch.
