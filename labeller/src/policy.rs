@@ -904,6 +904,11 @@ impl Policy {
             return Some(default);
         }
         let twin = realtime_prior_folder(base);
+        // Where int8 pays, the twin's int8 twin (`models install` quantises it too).
+        let twin_int8 = format!("{twin}_int8");
+        if self.int8 && folder_role(&self.models_dir, &twin_int8) == Some(Role::SemanticPrior) {
+            return Some(twin_int8);
+        }
         if folder_role(&self.models_dir, &twin) == Some(Role::SemanticPrior) {
             return Some(twin);
         }

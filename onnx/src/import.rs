@@ -301,6 +301,9 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
             && as_new_as(&manifest_path(&out), &manifest_path(&dir))
         {
             lines.push(format!("  {name}: present"));
+            // Its int8 twin, the realtime profile's prior where int8 pays (VNNI, and AVX2 on
+            // exact u8×u8 kernels); redone when older than the twin it quantises.
+            lines.extend(quantize_twin(models_dir, &name, false)?);
             continue;
         }
         let (w, h) = REALTIME_PRIOR_SIZE;
@@ -321,6 +324,7 @@ pub fn derive_realtime_priors(models_dir: &Path) -> Result<Vec<String>, ImportEr
             "  {name}: semantic prior = {src} at {w}x{h}, output stride {} (the realtime profile's; same weights)",
             os.pixels()
         ));
+        lines.extend(quantize_twin(models_dir, &name, false)?);
     }
     Ok(lines)
 }
@@ -412,9 +416,10 @@ pub fn derive_walkable_segmenters(models_dir: &Path) -> Result<Vec<String>, Mani
             continue;
         };
         // The realtime profile's smaller twin of a prior is not a segmenter of its own.
-        let twin = freespace_labeller::policy::REALTIME_PRIOR_SOURCES
-            .iter()
-            .any(|p| freespace_labeller::policy::realtime_prior_folder(p) == folder);
+        let twin = freespace_labeller::policy::REALTIME_PRIOR_SOURCES.iter().any(|p| {
+            let t = freespace_labeller::policy::realtime_prior_folder(p);
+            folder == t || folder == int8_name(&t)
+        });
         if prior.role != Role::SemanticPrior || twin {
             continue;
         }
