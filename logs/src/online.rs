@@ -135,14 +135,20 @@ impl<F> OnlinePositives<F> {
         self.engine.lasers.insert(stamp_ns, LaserSample { stamp: stamp_ns, min_range: min_range_m });
     }
 
+    /// Whether [`OnlinePositives::frame`] would keep a frame stamped `stamp_ns` (so a caller
+    /// copies an image only when it will be kept).
+    pub fn would_keep(&self, stamp_ns: i64) -> bool {
+        let gap = (self.limits.min_interval_s.max(0.0) * 1e9) as i64;
+        let too_soon = self.last_kept.is_some_and(|k| stamp_ns < k.saturating_add(gap) && stamp_ns >= k);
+        let too_old = self.last_decided.is_some_and(|d| stamp_ns <= d);
+        !(too_soon || too_old)
+    }
+
     /// Offers a camera frame; `false` when it was skipped (too soon after the last kept one).
     /// A frame older than one already decided is skipped too: its window has been pruned.
     pub fn frame(&mut self, stamp_ns: i64, frame: F) -> bool {
         self.counts.offered += 1;
-        let gap = (self.limits.min_interval_s.max(0.0) * 1e9) as i64;
-        let too_soon = self.last_kept.is_some_and(|k| stamp_ns < k.saturating_add(gap) && stamp_ns >= k);
-        let too_old = self.last_decided.is_some_and(|d| stamp_ns <= d);
-        if too_soon || too_old {
+        if !self.would_keep(stamp_ns) {
             self.counts.skipped += 1;
             return false;
         }

@@ -162,6 +162,35 @@ pub struct Ros2Args {
     /// ONNX Runtime threads per session, 0 = from the cores [default: 0].
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Learn online (needs --method model): positives by the paper's rules from the odometry
+    /// and the laser, labelled by the labeller in the background, a student trained every
+    /// --learn-every positives and swapped in when it is not worse on held-out positives.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true")]
+    pub learn: Option<bool>,
+    /// nav_msgs/Odometry topic for --learn [default: /odom].
+    #[arg(long)]
+    pub odom_topic: Option<String>,
+    /// sensor_msgs/JointState topic for --learn instead of odometry (needs --wheel-radius).
+    #[arg(long)]
+    pub joint_states_topic: Option<String>,
+    /// Wheel radius, metres (--joint-states-topic).
+    #[arg(long)]
+    pub wheel_radius: Option<f64>,
+    /// Track width, metres: odometry gives the two wheels of a differential drive.
+    #[arg(long)]
+    pub track_width: Option<f64>,
+    /// sensor_msgs/LaserScan topic for --learn [default: /scan].
+    #[arg(long)]
+    pub scan_topic: Option<String>,
+    /// Train after this many new labelled positives [default: 40].
+    #[arg(long)]
+    pub learn_every: Option<usize>,
+    /// Most labelled positives kept [default: 400].
+    #[arg(long)]
+    pub learn_keep: Option<usize>,
+    /// A student goes live at a held-out IoU of at least the live one's minus this [default: 0].
+    #[arg(long)]
+    pub learn_margin: Option<f64>,
     /// Local addresses DDS may use (repeatable; e.g. 127.0.0.1 for this host only)
     /// [default: every interface].
     #[arg(long)]
@@ -184,6 +213,8 @@ impl Ros2Args {
         }
         set!(namespace, image_topic, compressed, sync_tolerance_ms, method, workers, reliable, overlay, max_pixels, stats_period_s, work_size, no_flip, threads);
         set!(grid, grid_resolution, grid_length, grid_width, diagnostics_period_s, profile, tf, base_frame, plane_tolerance_deg, points, decimation, max_range, min_rate_hz, max_latency_ms);
+        set!(learn, odom_topic, scan_topic, learn_every, learn_keep, learn_margin);
+        set_opt!(joint_states_topic, wheel_radius, track_width);
         set_opt!(camera_height, camera_pitch, camera_roll, camera_frame, depth_topic, camera_info_topic, metrics_port, segmenter, models, mode, k, superpixels, pipeline_params, depth_model, semantic_prior, features);
         if p.workers == 0 {
             anyhow::bail!("workers must be at least 1");

@@ -103,6 +103,9 @@ pub fn status(node: &str, now: &Snapshot, previous: &Snapshot, period_s: f64, he
     for (k, v) in &now.decisions {
         kv(&format!("plane.{k}"), v.to_string());
     }
+    for (k, v) in &now.learn {
+        kv(&format!("learn.{k}"), if v.is_finite() { format!("{v}") } else { "n/a".into() });
+    }
     for (stage, l) in &now.stages {
         kv(
             &format!("latency.{stage}.p50_ms"),

@@ -104,6 +104,12 @@ pub mod types {
     pub const POINT_CLOUD2: (&str, &str) = ("sensor_msgs", "PointCloud2");
     /// `tf2_msgs/TFMessage`.
     pub const TF_MESSAGE: (&str, &str) = ("tf2_msgs", "TFMessage");
+    /// `nav_msgs/Odometry`.
+    pub const ODOMETRY: (&str, &str) = ("nav_msgs", "Odometry");
+    /// `sensor_msgs/JointState`.
+    pub const JOINT_STATE: (&str, &str) = ("sensor_msgs", "JointState");
+    /// `sensor_msgs/LaserScan`.
+    pub const LASER_SCAN: (&str, &str) = ("sensor_msgs", "LaserScan");
 }
 
 /// The mask's classes: 0 not free, 1 free.
@@ -324,9 +330,176 @@ pub struct TransformStamped {
     pub transform: Transform,
 }
 
+/// A row-major 6×6 covariance (`float64[36]`): 36 values with no length prefix in CDR.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Covariance6(pub [f64; 36]);
+
+impl Default for Covariance6 {
+    fn default() -> Self {
+        Self([0.0; 36])
+    }
+}
+
+impl Serialize for Covariance6 {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Covariance6 {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Covariance6;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("36 float64 values")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut a: A) -> Result<Covariance6, A::Error> {
+                let mut out = [0.0; 36];
+                for (i, o) in out.iter_mut().enumerate() {
+                    *o = a.next_element()?.ok_or_else(|| serde::de::Error::invalid_length(i, &self))?;
+                }
+                Ok(Covariance6(out))
+            }
+        }
+        d.deserialize_tuple(36, V)
+    }
+}
+
+/// `geometry_msgs/PoseWithCovariance`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseWithCovariance {
+    /// The pose.
+    pub pose: Pose,
+    /// Its covariance.
+    pub covariance: Covariance6,
+}
+
+/// `geometry_msgs/Twist`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Twist {
+    /// Linear velocity, m/s.
+    pub linear: Vector3,
+    /// Angular velocity, rad/s.
+    pub angular: Vector3,
+}
+
+/// `geometry_msgs/TwistWithCovariance`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TwistWithCovariance {
+    /// The twist.
+    pub twist: Twist,
+    /// Its covariance.
+    pub covariance: Covariance6,
+}
+
+/// `nav_msgs/Odometry` (`--learn`: the wheels' speed for the paper's rules).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Odometry {
+    /// Stamp and the pose's frame.
+    pub header: Header,
+    /// The twist's frame.
+    pub child_frame_id: String,
+    /// Pose in `header.frame_id`.
+    pub pose: PoseWithCovariance,
+    /// Twist in `child_frame_id`.
+    pub twist: TwistWithCovariance,
+}
+
+/// `sensor_msgs/JointState` (`--learn` with wheel joints).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct JointState {
+    /// Stamp.
+    pub header: Header,
+    /// Joint names.
+    pub name: Vec<String>,
+    /// Positions, rad or m.
+    pub position: Vec<f64>,
+    /// Velocities, rad/s or m/s.
+    pub velocity: Vec<f64>,
+    /// Efforts.
+    pub effort: Vec<f64>,
+}
+
+/// `sensor_msgs/LaserScan` (`--learn`: the paper's obstacle rule).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LaserScan {
+    /// Stamp and the laser's frame.
+    pub header: Header,
+    /// Angle of the first range, rad.
+    pub angle_min: f32,
+    /// Angle of the last range, rad.
+    pub angle_max: f32,
+    /// Angle step, rad.
+    pub angle_increment: f32,
+    /// Time between measurements, s.
+    pub time_increment: f32,
+    /// Time between scans, s.
+    pub scan_time: f32,
+    /// Smallest valid range, m.
+    pub range_min: f32,
+    /// Largest valid range, m.
+    pub range_max: f32,
+    /// Ranges, m.
+    pub ranges: Vec<f32>,
+    /// Intensities.
+    pub intensities: Vec<f32>,
+}
+
 /// `tf2_msgs/TFMessage` (what `/tf` and `/tf_static` carry).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TFMessage {
     /// Transforms.
     pub transforms: Vec<TransformStamped>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use freespace_logs::msgs::{self as logmsgs, Encoding};
+
+    /// CDR with the little-endian encapsulation header, as a DDS peer sends it.
+    fn cdr<T: Serialize>(m: &T) -> Vec<u8> {
+        let mut v = vec![0, 1, 0, 0];
+        v.extend(cdr_encoding::to_vec::<T, byteorder::LittleEndian>(m).unwrap());
+        v
+    }
+
+    fn header() -> Header {
+        Header { stamp: Time { sec: 12, nanosec: 345 }, frame_id: "odom".into() }
+    }
+
+    /// The `--learn` inputs encode as the logs crate's decoder (checked against files `rosbags`
+    /// wrote) reads them, and decode back: the field order and the 36-value covariances.
+    #[test]
+    fn learn_inputs_match_the_log_decoders_layout() {
+        let mut cov = Covariance6::default();
+        cov.0[35] = 9.5;
+        let o = Odometry {
+            header: header(),
+            child_frame_id: "base_link".into(),
+            pose: PoseWithCovariance { pose: Pose { position: Point { x: 1.0, y: 2.0, z: 0.0 }, orientation: Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 } }, covariance: cov },
+            twist: TwistWithCovariance { twist: Twist { linear: Vector3 { x: 1.25, y: 0.0, z: 0.0 }, angular: Vector3 { x: 0.0, y: 0.0, z: -0.5 } }, covariance: cov },
+        };
+        let b = cdr(&o);
+        let d = logmsgs::odometry(&b, Encoding::Cdr).unwrap();
+        assert_eq!((d.stamp, d.linear_x, d.angular_z), (12_000_000_345, 1.25, -0.5));
+        let back: Odometry = cdr_encoding::from_bytes::<Odometry, byteorder::LittleEndian>(&b[4..]).unwrap().0;
+        assert_eq!(back, o);
+
+        let s = LaserScan { header: header(), angle_min: -1.0, angle_max: 1.0, angle_increment: 0.5, range_min: 0.1, range_max: 20.0, ranges: vec![3.0, 0.5, 4.0, f32::INFINITY, 2.0], ..LaserScan::default() };
+        let d = logmsgs::laser_scan(&cdr(&s), Encoding::Cdr).unwrap();
+        assert_eq!((d.angle_min, d.angle_increment, d.range_min, d.range_max), (-1.0, 0.5, 0.1, 20.0));
+        assert_eq!(d.ranges.len(), 5);
+        assert_eq!(d.min_in_sector(-0.6, 0.6), Some(0.5));
+
+        let j = JointState { header: header(), name: vec!["l".into(), "r".into()], position: vec![0.0; 2], velocity: vec![10.0, 11.0], effort: vec![] };
+        let d = logmsgs::joint_state(&cdr(&j), Encoding::Cdr).unwrap();
+        assert_eq!((d.name, d.velocity), (j.name.clone(), j.velocity.clone()));
+    }
 }

@@ -157,7 +157,115 @@ pub fn check_params(p: &Params) -> Result<()> {
     if p.base_frame.trim_start_matches('/').is_empty() {
         bail!("base_frame must name a frame (e.g. base_footprint)");
     }
+    if p.learn {
+        if p.method != crate::params::Method::Model {
+            bail!("learn swaps the live segmenter for the students it trains: use method model (the labeller is the teacher, in the background)");
+        }
+        if p.joint_states_topic.is_some() && p.wheel_radius.is_none() {
+            bail!("joint_states_topic needs wheel_radius (metres) to turn the wheels' rad/s into m/s");
+        }
+        if p.learn_every == 0 || p.learn_keep < 2 {
+            bail!("learn_every must be at least 1 and learn_keep at least 2");
+        }
+        if !(p.learn_margin.is_finite() && p.learn_margin >= 0.0) {
+            bail!("learn_margin must be a non-negative IoU difference, got {}", p.learn_margin);
+        }
+        for (name, v) in [("wheel_radius", p.wheel_radius), ("track_width", p.track_width)] {
+            if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
+                bail!("{name} must be a positive number of metres");
+            }
+        }
+    }
     Ok(())
+}
+
+/// Takes every odometry, joint state and laser message waiting and gives them to the learner
+/// (a message that cannot be read is a counted `bad_message`; joint states without the
+/// configured wheels a counted `bad_joint_state`).
+fn feed_learner(l: &crate::learn::Learner, odom: Option<&Subscription<msg::Odometry>>, joints: Option<&Subscription<msg::JointState>>, scan: Option<&Subscription<msg::LaserScan>>, stats: &Stats) {
+    let bad = |what: &str, e: String| {
+        let n = stats.warn("bad_message");
+        if worth_logging(n) {
+            log(format!("warning: a {what} message could not be read (bad_message #{n}): {e}"));
+        }
+    };
+    if let Some(s) = odom {
+        loop {
+            match s.take() {
+                Ok(Some((m, _))) => l.odometry(m.header.stamp.nanos(), m.twist.twist.linear.x, m.twist.twist.angular.z),
+                Ok(None) => break,
+                Err(e) => {
+                    bad("odometry", format!("{e:?}"));
+                    break;
+                }
+            }
+        }
+    }
+    if let Some(s) = joints {
+        loop {
+            match s.take() {
+                Ok(Some((m, _))) => {
+                    if let Err(e) = l.joint_state(m.header.stamp.nanos(), &m.name, &m.velocity) {
+                        let n = stats.warn("bad_joint_state");
+                        if worth_logging(n) {
+                            log(format!("warning: joint state {}.{:09}: {e} (bad_joint_state #{n})", m.header.stamp.sec, m.header.stamp.nanosec));
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    bad("joint state", format!("{e:?}"));
+                    break;
+                }
+            }
+        }
+    }
+    if let Some(s) = scan {
+        loop {
+            match s.take() {
+                Ok(Some((m, _))) => l.laser(&freespace_logs::msgs::LaserScan {
+                    stamp: m.header.stamp.nanos(),
+                    angle_min: m.angle_min,
+                    angle_increment: m.angle_increment,
+                    range_min: m.range_min,
+                    range_max: m.range_max,
+                    ranges: m.ranges,
+                }),
+                Ok(None) => break,
+                Err(e) => {
+                    bad("laser scan", format!("{e:?}"));
+                    break;
+                }
+            }
+        }
+    }
+}
+
+/// Starts the online learner of `learn`: the teacher is the labeller with the policy's
+/// default profile (the best labels; it runs in the background), the student the deployed
+/// recipe, the first to beat the live segmenter `segmenter_dir(p)`.
+fn start_learner(p: &Params, stats: &Arc<Stats>) -> Result<crate::learn::Learner> {
+    use crate::learn::{LearnConfig, LearnPaths, Learner};
+    let models_dir = crate::process::models_dir(p);
+    let initial = crate::process::segmenter_dir(p)?;
+    let rules = freespace_logs::PositivesConfig { wheel_radius: p.wheel_radius, track_width: p.track_width, ..freespace_logs::PositivesConfig::default() };
+    let cfg = LearnConfig { rules, every: p.learn_every, keep: p.learn_keep, margin: p.learn_margin, ..LearnConfig::default() };
+    let teacher = Params {
+        method: crate::params::Method::Auto,
+        profile: freespace_labeller::policy::Profile::Default,
+        depth_topic: None,
+        threads: 1,
+        workers: 1,
+        ..p.clone()
+    };
+    let paths = LearnPaths { work_dir: crate::learn::session_work_dir(&models_dir), models_dir };
+    log(format!(
+        "learn: positives by the paper's rules (wheels > {} m/s over {} s, nothing within {} m), the labeller (profile default) as teacher, a student every {} positives; work in {}",
+        cfg.rules.speed, cfg.rules.window, cfg.rules.min_range, cfg.every, paths.work_dir.display()
+    ));
+    let l = Learner::start(cfg, paths, Some(initial), Box::new(move || Engine::load(&teacher, &|l| log(format!("learn teacher: {l}")))), Arc::new(log))?;
+    stats.set_learn(l.stats().clone());
+    Ok(l)
 }
 
 /// The grid geometry of the parameters.
@@ -493,6 +601,9 @@ const DEPTH: Token = Token(2);
 const WAKE: Token = Token(3);
 const CAMERA_INFO: Token = Token(4);
 const TF: Token = Token(5);
+const ODOM: Token = Token(6);
+const JOINTS: Token = Token(7);
+const SCAN: Token = Token(8);
 
 /// Runs the node until `stop` is set: loads one engine per worker, creates the topics, then
 /// receives, labels and publishes; on stop, finishes the frames in flight, publishes them and
@@ -502,6 +613,8 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     check_params(p)?;
     let topics = config.topics();
     let workers = p.workers.max(1);
+    let learner = if p.learn { Some(start_learner(p, stats)?) } else { None };
+    let live_cell = learner.as_ref().map(|l| l.live().clone());
 
     // Workers first: a configuration that cannot load fails before the node joins the graph.
     let slot: Arc<LatestSlot<Frame>> = Arc::new(LatestSlot::new());
@@ -514,6 +627,7 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         let (slot, out_tx, load_tx, waker, stats, cfg) = (slot.clone(), out_tx.clone(), load_tx.clone(), waker.clone(), stats.clone(), config.clone());
         let keep_rgb = p.overlay;
         let params = p.clone();
+        let live_cell = live_cell.clone();
         handles.push(std::thread::Builder::new().name(format!("freespace-ros2-worker-{i}")).spawn(move || {
             let quiet = |_: String| {};
             let mut engine = match Engine::load(&cfg.params, if i == 0 { &log } else { &quiet }) {
@@ -527,7 +641,25 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
                 }
             };
             let mut ground = GroundState::default();
+            let mut generation = 0;
             while let Some(f) = slot.take() {
+                // `learn`: a new live segmenter is opened between two frames.
+                if let Some(cell) = live_cell.as_ref().filter(|c| c.generation() != generation) {
+                    let (g, folder) = cell.current();
+                    generation = g;
+                    if let Some(folder) = folder {
+                        match freespace_labeller::models::SegmenterModel::open(&folder, &crate::process::segmenter_session(&params)) {
+                            Ok(s) => {
+                                engine = Engine::Model(Box::new(s));
+                                log(format!("worker {i}: the live segmenter is now {} (learn generation {g})", folder.display()));
+                            }
+                            Err(e) => {
+                                let n = stats.warn("learn_swap_failed");
+                                log(format!("warning: worker {i} could not open the learned segmenter {} ({n} so far): {e:#}; the previous one stays live", folder.display()));
+                            }
+                        }
+                    }
+                }
                 stats.stage("wait", f.decoded.elapsed().as_secs_f64() * 1e3);
                 let t0 = Instant::now();
                 let res = catch_unwind(AssertUnwindSafe(|| engine.run(&f.rgb, f.depth.as_ref(), f.camera.as_ref())));
@@ -665,6 +797,28 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     } else {
         None
     };
+    // `learn`: the wheels and the laser for the paper's rules.
+    let resolver_learn = config.resolver();
+    let mut odom_sub: Option<Subscription<msg::Odometry>> = None;
+    let mut joint_sub: Option<Subscription<msg::JointState>> = None;
+    let mut scan_sub: Option<Subscription<msg::LaserScan>> = None;
+    if p.learn {
+        match &p.joint_states_topic {
+            Some(j) => {
+                let name = resolver_learn.topic(j);
+                let t = topic(&mut node, &name, msg::types::JOINT_STATE, &in_qos)?;
+                joint_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
+            }
+            None => {
+                let name = resolver_learn.topic(&p.odom_topic);
+                let t = topic(&mut node, &name, msg::types::ODOMETRY, &in_qos)?;
+                odom_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
+            }
+        }
+        let name = resolver_learn.topic(&p.scan_topic);
+        let t = topic(&mut node, &name, msg::types::LASER_SCAN, &in_qos)?;
+        scan_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
+    }
     let mk = |node: &mut Node, name: &str| -> Result<Publisher<Image>> {
         let t = topic(node, name, msg::types::IMAGE, &out_qos)?;
         node.create_publisher(&t, None).map_err(|e| anyhow!("publishing {name}: {e:?}"))
@@ -714,6 +868,15 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     }
     if let Some(s) = tf_sub.as_mut() {
         poll.registry().register(s, TF, Interest::READABLE).context("registering the /tf_static reader")?;
+    }
+    if let Some(s) = odom_sub.as_mut() {
+        poll.registry().register(s, ODOM, Interest::READABLE).context("registering the odometry reader")?;
+    }
+    if let Some(s) = joint_sub.as_mut() {
+        poll.registry().register(s, JOINTS, Interest::READABLE).context("registering the joint state reader")?;
+    }
+    if let Some(s) = scan_sub.as_mut() {
+        poll.registry().register(s, SCAN, Interest::READABLE).context("registering the laser reader")?;
     }
     let fq_name = format!("{}{}{NODE_NAME}", resolver.namespace, if resolver.namespace == "/" { "" } else { "/" });
     log(format!(
@@ -903,6 +1066,12 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
             for f in frames.iter_mut() {
                 f.mount = mounts.for_frame(&f.header.frame_id, stats);
             }
+            if let Some(l) = &learner {
+                feed_learner(l, odom_sub.as_ref(), joint_sub.as_ref(), scan_sub.as_ref(), stats);
+                for f in &frames {
+                    l.frame(f.header.stamp.nanos(), &f.rgb);
+                }
+            }
             let mut paired: Vec<Frame> = Vec::new();
             for f in frames {
                 if depth_sub.is_none() {
@@ -988,6 +1157,10 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
     drop(depth_sub);
     drop(info_sub);
     drop(tf_sub);
+    if let Some(l) = learner {
+        log("stopping the learner (a round in progress is cancelled)".into());
+        l.stop();
+    }
     drop(metrics);
     drop(node);
     drop(context);

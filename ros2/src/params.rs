@@ -128,6 +128,28 @@ pub struct Params {
     pub no_flip: bool,
     /// ONNX Runtime threads per session (0: from the cores).
     pub threads: usize,
+    /// Learn online (`--learn`, default false; needs `method: model`): positives by the paper's
+    /// rules from `odom_topic` (or `joint_states_topic`) and `scan_topic`, labelled by the
+    /// labeller in the background, a student trained every `learn_every` positives, swapped
+    /// in when it is not worse on held-out positives (see `learn`).
+    pub learn: bool,
+    /// `nav_msgs/Odometry` topic for `learn` (default `/odom`; `twist.linear.x` is the speed).
+    pub odom_topic: String,
+    /// `sensor_msgs/JointState` topic for `learn` instead of odometry (needs `wheel_radius`).
+    pub joint_states_topic: Option<String>,
+    /// Wheel radius, metres, for `joint_states_topic`.
+    pub wheel_radius: Option<f64>,
+    /// Track width, metres: odometry then gives the two wheels of a differential drive.
+    pub track_width: Option<f64>,
+    /// `sensor_msgs/LaserScan` topic for `learn` (default `/scan`).
+    pub scan_topic: String,
+    /// Train after this many new labelled positives (default 40).
+    pub learn_every: usize,
+    /// Most labelled positives kept (default 400).
+    pub learn_keep: usize,
+    /// A student goes live when its held-out IoU against the teacher is at least the live
+    /// segmenter's minus this (default 0).
+    pub learn_margin: f64,
 }
 
 impl Default for Params {
@@ -176,6 +198,15 @@ impl Default for Params {
             work_size: 512,
             no_flip: false,
             threads: 0,
+            learn: false,
+            odom_topic: "/odom".into(),
+            joint_states_topic: None,
+            wheel_radius: None,
+            track_width: None,
+            scan_topic: "/scan".into(),
+            learn_every: 40,
+            learn_keep: 400,
+            learn_margin: 0.0,
         }
     }
 }

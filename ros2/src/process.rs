@@ -58,6 +58,27 @@ pub fn models_dir(p: &Params) -> PathBuf {
     p.models.clone().unwrap_or_else(models::default_models_dir)
 }
 
+/// The segmenter folder of `method: model`: `segmenter` (a folder, or one in the models
+/// directory), else the first segmenter-role model there.
+pub fn segmenter_dir(p: &Params) -> Result<PathBuf> {
+    let models_dir = models_dir(p);
+    Ok(match &p.segmenter {
+        Some(d) if d.is_dir() => d.clone(),
+        Some(d) if models_dir.join(d).is_dir() => models_dir.join(d),
+        Some(d) => bail!("segmenter folder {} not found (nor in {})", d.display(), models_dir.display()),
+        None => freespace_labeller::policy::find_segmenter(&models_dir).ok_or_else(|| {
+            anyhow!("method model needs a segmenter-role model and {} has none; use method auto, or pass --segmenter DIR", models_dir.display())
+        })?,
+    })
+}
+
+/// The ONNX Runtime session of the live segmenter. No spin-waiting threads: a robot's cores are
+/// shared with the rest of its stack, and under load two spinning threads ran the default
+/// segmenter 2-3x slower than one (docs/results.md, "The fast default segmenter").
+pub fn segmenter_session(p: &Params) -> SessionConfig {
+    SessionConfig { spinning: false, ..SessionConfig::with_threads(p.threads) }
+}
+
 /// What labels a frame: method `auto` (the labeller) or `model` (a segmenter).
 pub enum Engine {
     /// The unsupervised labeller with the policy's models.
@@ -100,22 +121,8 @@ impl Engine {
                 Ok(Engine::Auto(Box::new(l)))
             }
             Method::Model => {
-                let dir = match &p.segmenter {
-                    Some(d) if d.is_dir() => d.clone(),
-                    Some(d) if models_dir.join(d).is_dir() => models_dir.join(d),
-                    Some(d) => bail!("segmenter folder {} not found (nor in {})", d.display(), models_dir.display()),
-                    None => freespace_labeller::policy::find_segmenter(&models_dir).ok_or_else(|| {
-                        anyhow!(
-                            "method model needs a segmenter-role model and {} has none; use method auto, or pass --segmenter DIR",
-                            models_dir.display()
-                        )
-                    })?,
-                };
-                // No spin-waiting threads: a robot's cores are shared with the rest of its stack,
-                // and under load two spinning threads ran the default segmenter 2-3x slower than
-                // one (docs/results.md, "The fast default segmenter").
-                let session = SessionConfig { spinning: false, ..SessionConfig::with_threads(p.threads) };
-                let s = SegmenterModel::open(&dir, &session)
+                let dir = segmenter_dir(p)?;
+                let s = SegmenterModel::open(&dir, &segmenter_session(p))
                     .with_context(|| format!("loading the segmenter {}", dir.display()))?;
                 Ok(Engine::Model(Box::new(s)))
             }

@@ -54,6 +54,7 @@ pub struct Stats {
     decisions: Mutex<BTreeMap<&'static str, u64>>,
     mount: Mutex<Option<String>>,
     stages: Mutex<BTreeMap<&'static str, Stage>>,
+    learn: std::sync::OnceLock<std::sync::Arc<crate::learn::LearnStats>>,
 }
 
 /// Percentiles of one stage over the recent frames, ms.
@@ -108,6 +109,8 @@ pub struct Snapshot {
     pub latency_frames: usize,
     /// Per-stage latency (see [`STAGES`]); only stages that ran.
     pub stages: BTreeMap<&'static str, StageLatency>,
+    /// The learner's counters (`--learn`), empty without it.
+    pub learn: Vec<(&'static str, f64)>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -171,6 +174,11 @@ impl Stats {
         counter.fetch_add(1, Ordering::Relaxed);
     }
 
+    /// Reports the learner's counters with the node's (`--learn`).
+    pub fn set_learn(&self, learn: std::sync::Arc<crate::learn::LearnStats>) {
+        let _ = self.learn.set(learn);
+    }
+
     /// The counters now.
     pub fn snapshot(&self) -> Snapshot {
         let mut stages = BTreeMap::new();
@@ -205,6 +213,7 @@ impl Stats {
             latency_p95_ms: percentile(&total, 0.95),
             latency_frames: total.len(),
             stages,
+            learn: self.learn.get().map(|l| l.values()).unwrap_or_default(),
         }
     }
 
@@ -245,6 +254,10 @@ impl Stats {
         let _ = writeln!(s, "# TYPE freespace_ros2_plane_decisions_total counter");
         for (k, v) in &snap.decisions {
             let _ = writeln!(s, "freespace_ros2_plane_decisions_total{{decision=\"{k}\"}} {v}");
+        }
+        for (k, v) in &snap.learn {
+            let name = format!("freespace_ros2_learn_{k}");
+            let _ = writeln!(s, "# HELP {name} The online learner (--learn): {}.\n# TYPE {name} gauge\n{name} {}", k.replace('_', " "), if v.is_finite() { v.to_string() } else { "NaN".into() });
         }
         let _ = writeln!(s, "# HELP freespace_workers Worker threads (workers).\n# TYPE freespace_workers gauge\nfreespace_workers {workers}");
         let _ = writeln!(s, "# HELP freespace_stage_duration_seconds Time per stage of a frame (total: receipt to mask published).");

@@ -1,0 +1,151 @@
+//! `--learn` in process, on the simulated drive (`freespace_core::drive`): frames, odometry and
+//! laser scans stream into the learner in stamp order while a live worker labels every frame
+//! with the live segmenter and swaps it when the learner says so.
+//!
+//! Needs the installed models (the teacher's, the recipe's features model and the default
+//! segmenter); skips with a message when they are absent.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use freespace_core::drive::{Drive, DriveParams, Event};
+use freespace_core::image::{Mask, RgbImage};
+use freespace_core::metrics::confusion;
+use freespace_labeller::models::SegmenterModel;
+use freespace_labeller::runtime::SessionConfig;
+use freespace_logs::msgs::LaserScan;
+use freespace_ros2::learn::{LearnConfig, LearnPaths, Learner};
+use freespace_ros2::params::{Method, Params};
+use freespace_ros2::process::Engine;
+
+const SEGMENTER: &str = "deeplabv3_ade20k_walkable_257x193";
+
+fn real_models() -> Option<PathBuf> {
+    let dir = freespace_labeller::models::default_models_dir();
+    let need = [SEGMENTER, "deeplabv3_ade20k_features", "deeplabv3_ade20k"];
+    if need.iter().all(|m| dir.join(m).join("manifest.toml").is_file()) {
+        Some(dir)
+    } else {
+        eprintln!("SKIP: the models {need:?} are not installed in {} (run scripts/setup.sh)", dir.display());
+        None
+    }
+}
+
+/// A models directory of links to the installed models, which the learner may install into.
+fn linked_models(real: &Path, dir: &Path) {
+    for e in std::fs::read_dir(real).unwrap() {
+        let e = e.unwrap();
+        if e.path().join("manifest.toml").is_file() {
+            std::os::unix::fs::symlink(e.path(), dir.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn session() -> SessionConfig {
+    SessionConfig { spinning: false, ..SessionConfig::with_threads(1) }
+}
+
+fn scan_of(d: &Drive, i: usize) -> Option<LaserScan> {
+    let s = d.scan(i)?;
+    Some(LaserScan { stamp: s.stamp_ns, angle_min: Drive::laser_angle_min(), angle_increment: Drive::laser_angle_increment(), range_min: 0.05, range_max: 25.0, ranges: s.ranges })
+}
+
+fn mean_iou(model: &Path, frames: &[(RgbImage, Mask)]) -> f64 {
+    let mut s = SegmenterModel::open(model, &session()).unwrap();
+    let mut sum = 0.0;
+    for (rgb, gt) in frames {
+        let seg = s.predict(rgb).unwrap();
+        sum += confusion(&seg.argmax, gt, None).unwrap().iou();
+    }
+    sum / frames.len() as f64
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+/// The drive's positives are labelled by the teacher, a student is trained, beats the live
+/// segmenter on the held-out positives, is installed with its provenance and goes live; on the
+/// drive's exact masks the learned segmenter beats the initial one.
+#[test]
+fn the_node_learns_the_building_it_drives_through() {
+    let Some(real) = real_models() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let models = tmp.path().join("models");
+    std::fs::create_dir(&models).unwrap();
+    linked_models(&real, &models);
+    let initial = models.join(SEGMENTER);
+
+    let drive = Drive::new(&DriveParams { seed: 11, duration_s: 100.0, width: 320, height: 240, camera_hz: 5.0, ..DriveParams::default() });
+    // The drive is fed faster than real time: a queue that holds every positive.
+    let cfg = LearnConfig { every: 40, queue: 4096, ..LearnConfig::default() };
+    let teacher_params = Params { method: Method::Auto, profile: freespace_labeller::policy::Profile::Default, models: Some(models.clone()), threads: 1, ..Params::default() };
+    let log: Arc<dyn Fn(String) + Send + Sync> = Arc::new(|l| eprintln!("{l}"));
+    let learner = Learner::start(
+        cfg,
+        LearnPaths { models_dir: models.clone(), work_dir: tmp.path().join("work") },
+        Some(initial.clone()),
+        Box::new(move || Engine::load(&teacher_params, &|l| eprintln!("teacher: {l}"))),
+        log,
+    )
+    .unwrap();
+
+    // The live path: every frame through the live segmenter, swapped between frames.
+    let mut live = SegmenterModel::open(&initial, &session()).unwrap();
+    let mut generation = 0;
+    let mut latencies = Vec::new();
+    let mut eval: Vec<(RgbImage, Mask)> = Vec::new();
+    for ev in drive.events() {
+        match ev {
+            Event::Odom(i) => {
+                let o = drive.odometry()[i];
+                learner.odometry(o.stamp_ns, o.v, o.omega);
+            }
+            Event::Scan(i) => learner.laser(&scan_of(&drive, i).unwrap()),
+            Event::Frame(i) => {
+                let f = drive.frame(i).unwrap();
+                learner.frame(f.stamp_ns, &f.scene.rgb);
+                let t0 = Instant::now();
+                let _ = live.predict(&f.scene.rgb).unwrap();
+                latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+                if i % 5 == 2 {
+                    eval.push((f.scene.rgb.clone(), f.scene.free.clone()));
+                }
+                if learner.live().generation() != generation {
+                    let (g, folder) = learner.live().current();
+                    live = SegmenterModel::open(folder.as_ref().unwrap(), &session()).unwrap();
+                    generation = g;
+                }
+            }
+        }
+    }
+    // The drive is over: wait until the teacher has labelled every positive and a round ran.
+    let stats = learner.stats().clone();
+    let deadline = Instant::now() + Duration::from_secs(1500);
+    let get = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
+    while (learner.backlog().1 > 0 || get(&stats.rounds) == 0) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let values = stats.values();
+    eprintln!("learner: {values:?}");
+    assert!(get(&stats.positives) >= 40, "{values:?}");
+    assert!(get(&stats.rounds) >= 1, "no round within the deadline: {values:?}");
+    assert_eq!(get(&stats.failed), 0, "{values:?}");
+    assert!(get(&stats.swaps) >= 1, "the student did not go live: {values:?}");
+    let (g, folder) = learner.live().current();
+    assert!(g >= 1);
+    let learned = folder.unwrap();
+    assert!(learned.starts_with(&models) && learned.join("provenance.json").is_file(), "{}", learned.display());
+    let prov: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(learned.join("provenance.json")).unwrap()).unwrap();
+    assert!(prov["training_positives"].as_u64().unwrap() >= 20, "{prov}");
+    learner.stop();
+
+    let before = mean_iou(&initial, &eval);
+    let after = mean_iou(&learned, &eval);
+    let p50 = percentile(&mut latencies.clone(), 0.5);
+    let p95 = percentile(&mut latencies, 0.95);
+    eprintln!("exact masks of {} drive frames: initial {before:.3}, learned {after:.3}; live path p50 {p50:.1} ms, p95 {p95:.1} ms while learning", eval.len());
+    assert!(after > before + 0.05, "learned {after:.3} vs initial {before:.3}");
+}
