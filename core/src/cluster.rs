@@ -16,6 +16,11 @@ pub enum Selection {
     LargestDepth,
     /// Cluster 0, the one initialised from the prior (Tsutsui et al.).
     ClusterZero,
+    /// The cluster whose superpixels have the largest mean disparity (inverse depth): the
+    /// nearest one. The other reading of the depth-guided paper, whose depth network
+    /// (Monodepth2) outputs disparity: its "largest depth" may mean the largest network
+    /// output.
+    LargestDisparity,
 }
 
 /// Weighted k-means parameters.
@@ -226,18 +231,28 @@ pub fn depth_prior(sp: &Superpixels) -> Vec<f32> {
     sp.stats.iter().map(|s| if max > 0.0 { s.mean_depth_m / max } else { 0.0 }).collect()
 }
 
+/// Disparity prior: each superpixel's inverse mean depth divided by the largest (near areas
+/// weigh most: the depth prior of [`Selection::LargestDisparity`]'s reading); 0 without depth.
+pub fn disparity_prior(sp: &Superpixels) -> Vec<f32> {
+    let inv: Vec<f32> = sp.stats.iter().map(|s| if s.mean_depth_m > 0.0 { 1.0 / s.mean_depth_m } else { 0.0 }).collect();
+    let max = inv.iter().copied().filter(|v| v.is_finite()).fold(0f32, f32::max);
+    inv.iter().map(|&v| if max > 0.0 && v.is_finite() { v / max } else { 0.0 }).collect()
+}
+
 /// Picks the free-space cluster: `ClusterZero`, or the cluster with the largest
-/// pixel-weighted mean depth (`depth` and `pixels` per row). Returns the cluster index.
+/// pixel-weighted mean depth (`LargestDepth`) or mean disparity (`LargestDisparity`) (`depth`
+/// and `pixels` per row; rows without depth do not count). Returns the cluster index.
 pub fn select_cluster(sel: Selection, assignment: &[usize], depth: &[f32], pixels: &[u32], k: usize) -> usize {
     match sel {
         Selection::ClusterZero => 0,
-        Selection::LargestDepth => {
+        Selection::LargestDepth | Selection::LargestDisparity => {
             let mut s = vec![0f64; k.max(1)];
             let mut n = vec![0f64; k.max(1)];
             for (i, &c) in assignment.iter().enumerate() {
                 let (d, m) = (depth.get(i).copied().unwrap_or(0.0), pixels.get(i).copied().unwrap_or(1));
                 if c < s.len() && d > 0.0 {
-                    s[c] += d as f64 * m as f64;
+                    let v = if sel == Selection::LargestDisparity { 1.0 / d as f64 } else { d as f64 };
+                    s[c] += v * m as f64;
                     n[c] += m as f64;
                 }
             }
@@ -302,6 +317,10 @@ mod tests {
         let depth = [1.0, 5.0, 7.0, 3.0];
         assert_eq!(select_cluster(Selection::LargestDepth, &assign, &depth, &[1, 1, 1, 1], 3), 1);
         assert_eq!(select_cluster(Selection::ClusterZero, &assign, &depth, &[1, 1, 1, 1], 3), 0);
+        // Mean disparity: cluster 0 (1/1) beats cluster 2 (1/3) and cluster 1 (mean of 1/5, 1/7).
+        assert_eq!(select_cluster(Selection::LargestDisparity, &assign, &depth, &[1, 1, 1, 1], 3), 0);
+        // A row without depth does not count for either reading.
+        assert_eq!(select_cluster(Selection::LargestDisparity, &[0, 1], &[0.0, 2.0], &[1, 1], 2), 1);
     }
 
     #[test]

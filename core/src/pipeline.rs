@@ -15,10 +15,10 @@
 
 use crate::align::{align, AlignParams, Descriptors, FeatureGrid};
 use crate::appearance::{self_trained_prior, AppearanceParams};
-use crate::cluster::{depth_prior, select_cluster, weighted_kmeans, KMeansParams, LocationPrior, Selection};
+use crate::cluster::{depth_prior, disparity_prior, select_cluster, weighted_kmeans, KMeansParams, LocationPrior, Selection};
 use crate::dasp::{dasp, DaspParams};
-use crate::geometry::{fit_ground_plane_guided, ground_cues, GroundFit, GroundParams};
-use crate::image::{check_same_size, DepthMap, ImageError, Intrinsics, Mask, RgbImage};
+use crate::geometry::{fit_floor_planes, ground_cues, FloorPlanes, GroundFit, GroundParams};
+use crate::image::{check_same_size, DepthMap, DepthScale, ImageError, Intrinsics, Mask, RgbImage};
 use crate::postprocess::{postprocess, PostprocessParams};
 use crate::slic::{rgb_to_lab, slic, SlicParams};
 use crate::superpixels::{Members, Superpixels};
@@ -127,6 +127,16 @@ pub struct CueParams {
     /// score with a semantic prior: the clustering groups superpixels that look like the
     /// confident floor.
     pub cluster_vote: f32,
+    /// Superpixels on a raised horizontal surface ([`crate::geometry::FloorPlanes::raised`]:
+    /// a table, bench, sill or bed above the floor) get no ground likelihood. On (generated
+    /// scenes seen from 1.2 m: raised tops called free 40 % → 0.9 %; hospital `train` without
+    /// a prior 0.678 → 0.688, with it ±0.000; docs/results.md).
+    pub raised_veto: bool,
+    /// With a semantic prior, the per-pixel score of a superpixel on a raised surface is at
+    /// most this (below `threshold`: not free whatever the prior says; 1 = no cap). Needs
+    /// `raised_veto`. Off: 0.45 cost 0.011 on hospital `train` (monocular depth puts parts of
+    /// the real floor on raised levels).
+    pub raised_score_cap: f32,
 }
 
 impl Default for CueParams {
@@ -146,6 +156,8 @@ impl Default for CueParams {
             plane_from_semantic: true,
             threshold: 0.5,
             cluster_vote: 0.0,
+            raised_veto: true,
+            raised_score_cap: 1.0,
         }
     }
 }
@@ -174,6 +186,22 @@ pub struct PipelineParams {
     pub appearance: AppearanceParams,
     /// Mask post-processing (default mode; the paper and Tsutsui modes use none).
     pub post: PostprocessParams,
+    /// Which reading of the paper's free-space rule [`Mode::Paper`] runs.
+    pub paper_rule: PaperRule,
+}
+
+/// The two readings of the depth-guided paper's rule "the free-space cluster is the one with
+/// the largest depth" ([`Mode::Paper`]). Names (serde): `farthest`, `nearest`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PaperRule {
+    /// Literal (default): the depth prior (mean depth / largest) and the cluster with the
+    /// largest mean depth, the farthest.
+    #[default]
+    Farthest,
+    /// Monodepth2, the paper's depth network, outputs disparity: the prior is the disparity
+    /// (inverse depth / largest) and the cluster with the largest mean disparity, the nearest.
+    Nearest,
 }
 
 impl Default for PipelineParams {
@@ -189,6 +217,7 @@ impl Default for PipelineParams {
             cues: CueParams::default(),
             appearance: AppearanceParams::default(),
             post: PostprocessParams::default(),
+            paper_rule: PaperRule::Farthest,
         }
     }
 }
@@ -277,19 +306,32 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
     let location = p.location.weights(&members, w, h);
     let mut ground = None;
     let mut geo_prior: Option<Vec<f32>> = None;
+    let mut raised: Vec<bool> = Vec::new();
     let prior: Vec<f32> = match p.mode {
+        Mode::Paper if p.paper_rule == PaperRule::Nearest => disparity_prior(&sp),
         Mode::Paper => depth_prior(&sp),
         Mode::Tsutsui => location.clone(),
         Mode::Geometric => {
             let guide = if p.cues.plane_from_semantic { semantic.as_deref() } else { None };
-            ground = if input.depth.is_some() { fit_ground_plane_guided(&sp, h, &p.ground, guide) } else { None };
+            let metric = input.depth.is_some_and(|d| d.scale() == DepthScale::Metric);
+            let planes = match input.depth {
+                Some(_) => fit_floor_planes(&sp, h, &p.ground, guide, metric),
+                None => None,
+            };
+            if let (true, Some(pl)) = (p.cues.raised_veto, &planes) {
+                raised = on_raised(&sp, pl, &p.ground);
+            }
+            ground = planes.map(|pl| pl.floor);
             if input.depth.is_some() && ground.is_none() {
                 notes.push("no ground plane found in the lower image: location prior used".to_string());
             }
-            let geo = match &ground {
+            let mut geo = match &ground {
                 Some(fit) => ground_prior(&sp, fit, &p.cues),
                 None => location.clone(),
             };
+            for (g, _) in geo.iter_mut().zip(&raised).filter(|(_, r)| **r) {
+                *g = 0.0;
+            }
             geo_prior = Some(geo.clone());
             match &semantic {
                 Some(s) => {
@@ -328,7 +370,11 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
     let free_cluster = match p.mode {
         Mode::Paper => {
             let depth: Vec<f32> = sp.stats.iter().map(|s| s.mean_depth_m).collect();
-            select_cluster(Selection::LargestDepth, &km.assignment, &depth, &pixels, k)
+            let sel = match p.paper_rule {
+                PaperRule::Farthest => Selection::LargestDepth,
+                PaperRule::Nearest => Selection::LargestDisparity,
+            };
+            select_cluster(sel, &km.assignment, &depth, &pixels, k)
         }
         Mode::Tsutsui => select_cluster(Selection::ClusterZero, &km.assignment, &[], &pixels, k),
         Mode::Geometric => largest_mean(&km.assignment, &prior, &pixels, k),
@@ -365,13 +411,19 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         let labels = sp.labels.as_slice();
         let sem_sp = semantic.as_deref().unwrap_or(&[]);
         let b = p.cues.semantic_superpixel_share.clamp(0.0, 1.0);
+        let cap = p.cues.raised_score_cap;
         let score: Vec<f32> = (0..w * h)
             .map(|i| {
                 let l = labels[i] as usize;
                 let s = (1.0 - b) * sem[i] + b * sem_sp.get(l).copied().unwrap_or(sem[i]);
                 let fused = a * s + (1.0 - a) * geo[l];
                 let g = p.cues.cluster_vote.clamp(0.0, 1.0);
-                (1.0 - g) * fused + g * if free[l] { 1.0 } else { 0.0 }
+                let v = (1.0 - g) * fused + g * if free[l] { 1.0 } else { 0.0 };
+                if raised.get(l).copied().unwrap_or(false) {
+                    v.min(cap)
+                } else {
+                    v
+                }
             })
             .collect();
         raw_mask = hysteresis(w, h, &score, p.cues.threshold, p.cues.hysteresis_low.min(p.cues.threshold));
@@ -399,6 +451,22 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         notes,
         score: fused_score,
     })
+}
+
+/// Superpixels on one of `planes.raised`: depth, a centroid within the inlier band of the
+/// raised plane, a normal that agrees with it.
+fn on_raised(sp: &Superpixels, planes: &FloorPlanes, g: &GroundParams) -> Vec<bool> {
+    let cos_n = g.max_normal_angle_deg.to_radians().cos();
+    sp.stats
+        .iter()
+        .map(|s| {
+            s.valid_depth_count > 0
+                && planes.raised.iter().any(|q| {
+                    q.height(s.centroid_m).abs() <= g.inlier_band * q.d
+                        && crate::linalg::dot3(s.normal, q.normal) >= cos_n
+                })
+        })
+        .collect()
 }
 
 /// Ground likelihood per superpixel: a Gaussian in height above the plane (in camera
@@ -519,7 +587,10 @@ fn descriptors(
         Mode::Paper => {
             if input.features.is_empty() {
                 // No network features: depth and normal stand in for them.
-                let dp = depth_prior(sp);
+                let dp = match p.paper_rule {
+                    PaperRule::Farthest => depth_prior(sp),
+                    PaperRule::Nearest => disparity_prior(sp),
+                };
                 let g: Vec<f32> =
                     sp.stats.iter().zip(&dp).flat_map(|(s, &d)| [d, s.normal[0], s.normal[1], s.normal[2]]).collect();
                 parts.push((Descriptors { dim: 4, data: g }, 1.0));

@@ -41,3 +41,63 @@ fn depth_beats_rgb_only_and_the_literal_paper_rule() {
     println!("geometric {geo:.3}, rgb-only {rgb:.3}, paper-literal {paper:.3}");
     assert!(geo > rgb && geo > paper);
 }
+
+/// Scenes with raised surfaces (a low table or bed ahead, a bench and a sill along the walls;
+/// `SceneParams::raised_surfaces`) seen from 1.2 m, where their tops are in view: at most 2 %
+/// of the tops' pixels are called free, without a semantic prior and with one that hesitates
+/// on them (0.65 on the tops, 0.85 on the floor). The single RANSAC plane without the raised
+/// veto (the rule before issue 22) called about 40 % of them free without a prior.
+#[test]
+fn raised_surfaces_are_not_free() {
+    use freespace_core::geometry::FloorRule;
+    let old = {
+        let mut p = PipelineParams::default();
+        p.ground.floor_rule = FloorRule::Largest;
+        p.cues.raised_veto = false;
+        p
+    };
+    for (name, p, prior) in [
+        ("default, no prior", PipelineParams::default(), None),
+        ("default, hesitant prior", PipelineParams::default(), Some(0.65f32)),
+        ("single plane, no veto, no prior", old, None),
+    ] {
+        let (mut tops_px, mut tops_free) = (0usize, 0usize);
+        let mut conf = Vec::new();
+        for seed in 100..106 {
+            for kind in [SceneKind::Corridor, SceneKind::Room] {
+                let s = render(&SceneParams { width: 640, height: 480, seed, kind, camera_height_m: 1.2, raised_surfaces: true, ..Default::default() });
+                let tops = s.raised_tops(0.2);
+                let sem: Option<Vec<f32>> = prior.map(|t| {
+                    s.free.as_slice().iter().zip(tops.as_slice()).map(|(&f, &r)| if f { 0.85 } else if r { t } else { 0.05 }).collect()
+                });
+                let input = PipelineInput { rgb: &s.rgb, depth: Some(&s.depth), intrinsics: s.intrinsics, features: &[], semantic_prior: sem.as_deref() };
+                let r = run(&input, &p).expect("pipeline runs");
+                tops_px += tops.count();
+                tops_free += tops.as_slice().iter().zip(r.mask.as_slice()).filter(|(t, m)| **t && **m).count();
+                conf.push(confusion(&r.mask, &s.free, None).expect("same size"));
+            }
+        }
+        let share = tops_free as f64 / tops_px.max(1) as f64;
+        let miou = summarize(&conf).mean_iou;
+        println!("{name}: raised tops called free {:.2} % of {tops_px} px, mean IoU {miou:.3}", 100.0 * share);
+        assert!(tops_px > 20_000, "too few raised-top pixels in view: {tops_px}");
+        if name.starts_with("default") {
+            assert!(share <= 0.02, "{name}: {:.2} % of the raised tops called free", 100.0 * share);
+        } else {
+            assert!(share > 0.1, "{name}: the old rule called only {:.2} % free: the scenes no longer test it", 100.0 * share);
+        }
+    }
+}
+
+/// The paper's rule read both ways (issue 22): the literal "largest depth" cluster is the far
+/// wall on these scenes; the largest-disparity (nearest) cluster, the other reading of the
+/// Monodepth2 output, overlaps the floor far more, but stays below the default.
+#[test]
+fn paper_rule_nearest_reading_beats_the_literal_one() {
+    use freespace_core::pipeline::PaperRule;
+    let far = summarize(&evaluate(&PipelineParams::paper(), true, 200..203)).mean_iou;
+    let near = summarize(&evaluate(&PipelineParams { paper_rule: PaperRule::Nearest, ..PipelineParams::paper() }, true, 200..203)).mean_iou;
+    let geo = summarize(&evaluate(&PipelineParams::default(), true, 200..203)).mean_iou;
+    println!("paper farthest {far:.3}, paper nearest {near:.3}, default {geo:.3}");
+    assert!(near > far + 0.1 && geo > near, "farthest {far:.3}, nearest {near:.3}, default {geo:.3}");
+}
