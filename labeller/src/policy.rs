@@ -6,9 +6,9 @@
 //! Each role has a preference list of folder names, best first; the default is the first one
 //! installed in the models directory whose manifest has that role:
 //!
-//! | role | with VNNI (int8 pays) | without | source |
+//! | role | int8 pays (VNNI; AVX2 where marked) | without | source |
 //! |---|---|---|---|
-//! | depth (with a semantic prior) | `pydnet_indoor_int8`, `pydnet_indoor`, `depth_anything_v2_small` | `pydnet_indoor`, `pydnet_indoor_int8`, `depth_anything_v2_small` | `models import` / hub |
+//! | depth (with a semantic prior) | `pydnet_indoor_int8`, `pydnet_indoor_int7`, `pydnet_indoor`, `depth_anything_v2_small`; on AVX2 without VNNI [`AVX2_DEPTH`] (`pydnet_indoor_int7`, 7-bit weights) first | `pydnet_indoor`, `pydnet_indoor_int8`, `pydnet_indoor_int7`, `depth_anything_v2_small` | `models import` / hub |
 //! | depth (without a prior) | `pydnet_indoor`, `pydnet_indoor_int8`, `depth_anything_v2_small` | same | int8 depth costs 0.07 IoU without a prior |
 //! | semantic prior | `deeplabv3_ade20k_int8`, `deeplabv3_ade20k`, `segformer_b0_ade` | `deeplabv3_ade20k`, `deeplabv3_ade20k_int8`, `segformer_b0_ade` | `models import` / hub |
 //! | appearance features | `efficientnet_lite0` | same | `models import` / built from PyPI |
@@ -512,6 +512,52 @@ pub enum PolicyError {
     /// The `params` object does not describe pipeline parameters.
     #[error("the pipeline parameters are not a valid PipelineParams JSON object: {0}")]
     Params(String),
+    /// A camera height that is not a positive finite number of metres.
+    #[error("the camera height must be a positive number of metres, got {0}")]
+    CameraHeight(f32),
+}
+
+impl LabelRequest {
+    /// Tells the pipeline the camera's height above the floor in metres (`label
+    /// --camera-height`, a robot's mount): merged into [`LabelRequest::params`] as
+    /// `ground.camera_height_m`, over anything the `params` object says. With metric depth
+    /// (sensor depth) the floor is then the horizontal level at that height
+    /// ([`freespace_core::geometry::fit_floor_planes`]); monocular (relative) depth ignores it.
+    pub fn set_camera_height(&mut self, metres: f32) -> Result<(), PolicyError> {
+        if !(metres.is_finite() && metres > 0.0) {
+            return Err(PolicyError::CameraHeight(metres));
+        }
+        let patch = serde_json::json!({ "ground": { "camera_height_m": metres } });
+        let mut base = match self.params.take() {
+            Some(v @ serde_json::Value::Object(_)) => v,
+            // Not an object: `resolve` reports it; keep it so it still does.
+            Some(other) => {
+                self.params = Some(other);
+                return Ok(());
+            }
+            None => serde_json::json!({}),
+        };
+        merge_into(&mut base, &patch);
+        self.params = Some(base);
+        Ok(())
+    }
+}
+
+/// Merges `patch` into `base`, adding keys `base` lacks (the request's partial object).
+fn merge_into(base: &mut serde_json::Value, patch: &serde_json::Value) {
+    match (base, patch) {
+        (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+            for (k, v) in p {
+                match b.get_mut(k) {
+                    Some(slot) => merge_into(slot, v),
+                    None => {
+                        b.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        (b, p) => *b = p.clone(),
+    }
 }
 
 /// A labeller configuration and what the policy chose or dropped on the way (for logs).
@@ -1711,6 +1757,29 @@ mod tests {
             "{:?}",
             ts.notes
         );
+    }
+
+    #[test]
+    fn camera_height_reaches_the_ground_parameters_over_the_params_object() {
+        let dir = full_install();
+        let mut req = LabelRequest {
+            params: Some(serde_json::json!({ "ground": { "iterations": 50, "camera_height_m": 2.0 } })),
+            ..LabelRequest::default()
+        };
+        req.set_camera_height(0.62).unwrap();
+        let r = labeller_config(dir.path(), &req).unwrap();
+        assert_eq!(r.config.params.ground.camera_height_m, Some(0.62));
+        assert_eq!(r.config.params.ground.iterations, 50);
+        // Without a params object, and without the option at all.
+        let mut plain = LabelRequest::default();
+        plain.set_camera_height(1.5).unwrap();
+        let r = labeller_config(dir.path(), &plain).unwrap();
+        assert_eq!(r.config.params.ground.camera_height_m, Some(1.5));
+        let r = labeller_config(dir.path(), &LabelRequest::default()).unwrap();
+        assert_eq!(r.config.params.ground.camera_height_m, None);
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            assert!(matches!(LabelRequest::default().set_camera_height(bad), Err(PolicyError::CameraHeight(_))));
+        }
     }
 
     #[test]

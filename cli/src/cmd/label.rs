@@ -106,6 +106,11 @@ pub struct LabelArgs {
     /// same masks).
     #[arg(long)]
     sequential_models: bool,
+    /// Camera height above the floor, metres (a robot's mount). With sensor depth
+    /// (`--depth-dir`, metric) the floor is the horizontal level at that height, not a table
+    /// or sill; monocular depth is relative and ignores it.
+    #[arg(long, value_name = "METRES")]
+    camera_height: Option<f32>,
 }
 
 /// `--profile`: `Profile`'s own parser (the names the ROS 2 node's `profile` takes too).
@@ -128,7 +133,7 @@ impl LabelArgs {
             ),
             None => None,
         };
-        Ok(LabelRequest {
+        let mut req = LabelRequest {
             profile: self.profile,
             mode: self.mode,
             k: self.k,
@@ -142,7 +147,11 @@ impl LabelArgs {
             flip: self.no_flip.then_some(false),
             threads: 0,
             concurrent_models: !self.sequential_models && self.jobs <= 1,
-        })
+        };
+        if let Some(h) = self.camera_height {
+            req.set_camera_height(h).map_err(|e| Usage(e.to_string()))?;
+        }
+        Ok(req)
     }
 }
 
