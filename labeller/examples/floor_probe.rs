@@ -8,7 +8,8 @@
 //!
 //! Env: `FP_NO_SEMANTIC=1` (no prior; EfficientNet features for the appearance model),
 //! `FP_NO_FLIP=1` (the prior without its flip), `FP_CSV=FILE` (per-photo IoU),
-//! `FP_DUMP=DIR` (per photo: photo, ground truth and mask overlay, ground likelihood, prior).
+//! `FP_DUMP=DIR` (per photo: photo, ground truth and mask overlay, ground likelihood, prior),
+//! `FP_TIME=other.json` (times `pipeline::run` with both parameter sets, interleaved).
 //! Fill the cache first with `PROBE_TTA=1 PROBE_FEATURES=1 cargo run --release -p
 //! freespace-labeller --example probe -- DATA_DIR CACHE_DIR`.
 use anyhow::{Context, Result};
@@ -67,6 +68,11 @@ fn main() -> Result<()> {
     stems.sort();
     let (train, val) = (list(&data, "train.txt"), list(&data, "val.txt"));
     let mut rows: Vec<(String, f64)> = Vec::new();
+    let time_against: Option<PipelineParams> = match std::env::var("FP_TIME") {
+        Ok(f) => Some(serde_json::from_str(&std::fs::read_to_string(f)?)?),
+        Err(_) => None,
+    };
+    let mut times: (Vec<f64>, Vec<f64>) = (Vec::new(), Vec::new());
     for stem in &stems {
         let img = image::open(data.join("images").join(format!("{stem}.png")))?.to_rgb8();
         let (w0, h0) = (img.width() as usize, img.height() as usize);
@@ -104,6 +110,17 @@ fn main() -> Result<()> {
             semantic_prior: semantic_on.then_some(&sem[..]),
         };
         let out = run(&input, &params)?;
+        if let Some(other) = &time_against {
+            // Interleaved A/B of `run` alone: the parameters file against FP_TIME's.
+            for _ in 0..3 {
+                let t = std::time::Instant::now();
+                run(&input, other)?;
+                times.0.push(t.elapsed().as_secs_f64() * 1e3);
+                let t = std::time::Instant::now();
+                run(&input, &params)?;
+                times.1.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
         let c = confusion(&out.mask, &gt, ignore.as_ref())?;
         rows.push((stem.clone(), c.iou()));
         if let Some(d) = &dump {
@@ -158,5 +175,13 @@ fn main() -> Result<()> {
         std::fs::write(csv, body)?;
     }
     println!("train({nt}) {t:.4}  val({nv}) {v:.4}  all({na}) {a:.4}");
+    if time_against.is_some() {
+        let med = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(0.0)
+        };
+        let (a, b) = (med(&mut times.0), med(&mut times.1));
+        println!("pipeline::run median over {} runs each, interleaved: FP_TIME params {a:.2} ms, these params {b:.2} ms ({:+.1} %)", times.0.len(), 100.0 * (b / a - 1.0));
+    }
     Ok(())
 }
