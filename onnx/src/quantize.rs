@@ -12,6 +12,10 @@
 //! The float graph first goes through ONNX Runtime's basic optimisations (batch-norm and
 //! `Mul`/`Add` folded into convolutions) so every folded convolution gets one set of scales.
 //! On AVX-512 VNNI cores this makes PyDNet++ and DeepLabV3 about 2.2× faster (docs/performance.md, "int8 models").
+//!
+//! [`QuantizeOptions`] choose the weight range and convolutions kept float: the AVX2 twins
+//! ([`QuantizeOptions::AVX2`], 7-bit weights) stay exact on the u8×s8 kernels of x86 CPUs
+//! without VNNI, which saturate with 8-bit weights (docs/performance.md, "int8 without VNNI").
 
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
