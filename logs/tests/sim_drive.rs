@@ -50,7 +50,7 @@ fn positives_pick_exactly_the_ground_truth_frames() {
     let dir = tempfile::tempdir().unwrap();
     for seed in 0..3u64 {
         let (drive, path) = write(dir.path(), &format!("d{seed}.mcap"), &params(seed, 180.0, 96, 72), &SimDriveOptions::default());
-        let report = scan(&[path.clone()], &config(seed == 2), &mut NullSink, &mut |_| {}).unwrap();
+        let report = scan(std::slice::from_ref(&path), &config(seed == 2), &mut NullSink, &mut |_| {}).unwrap();
         assert!(report.first_error().is_none());
         let used = &report.files[0].topics;
         assert_eq!(used.image.as_ref().map(|t| t.0.as_str()), Some(IMAGE_TOPIC), "seed {seed}");
@@ -100,7 +100,7 @@ fn positives_pick_exactly_the_ground_truth_frames() {
 fn frame_reading_keeps_a_superset() {
     let dir = tempfile::tempdir().unwrap();
     let (_, path) = write(dir.path(), "d.mcap", &params(4, 120.0, 64, 48), &SimDriveOptions::default());
-    let w = scan(&[path.clone()], &config(false), &mut NullSink, &mut |_| {}).unwrap();
+    let w = scan(std::slice::from_ref(&path), &config(false), &mut NullSink, &mut |_| {}).unwrap();
     let cfg = PositivesConfig {
         laser_window: LaserWindow::Frame,
         ..config(false)

@@ -96,7 +96,7 @@ pub fn run(a: SimDriveArgs) -> Result<()> {
     let show = !a.quiet && std::io::stderr().is_terminal();
     let t0 = Instant::now();
     let mut bar = |done: usize, total: usize| {
-        if show && (done % 10 == 0 || done == total) {
+        if show && (done.is_multiple_of(10) || done == total) {
             eprint!("\rframes {done}/{total}");
             let _ = std::io::stderr().flush();
         }
