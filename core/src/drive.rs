@@ -38,7 +38,7 @@
 //! **Ground truth of the rules** ([`FrameTruth`]): the paper's conditions checked over the whole
 //! window `[t − w/2, t + w/2]` in continuous time (speed at every 1 ms, the laser's frontal
 //! sector at every 5 ms), not only at the samples a log holds. A rule applied to the samples
-//! ([`freespace-logs`' `positives`]) agrees with it on every frame marked
+//! (`freespace positives`, `freespace_logs::scan`) agrees with it on every frame marked
 //! [`FrameTruth::certain`]; the others are frames whose only violation is shorter than a sample
 //! period or lies within a sample period (or the rule's tolerance) of the window's ends, where
 //! the samples may miss it.
