@@ -22,7 +22,8 @@ use crate::msg::{Header, Image, OccupancyGrid, PointCloud2};
 use crate::params::{Method, Params};
 
 /// The policy request the parameters make: the same fields, defaults and rules as
-/// `freespace label` (so the node's masks equal the CLI's for the mode).
+/// `freespace label` (so the node's masks equal the CLI's for the mode; `camera_height` is
+/// `label --camera-height`).
 pub fn label_request(p: &Params) -> Result<LabelRequest> {
     let mode = match &p.mode {
         Some(m) => Some(m.parse().map_err(|e| anyhow!("mode '{m}': {e}"))?),
@@ -35,7 +36,7 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
         ),
         None => None,
     };
-    Ok(LabelRequest {
+    let mut req = LabelRequest {
         profile: p.profile,
         mode,
         k: p.k,
@@ -49,7 +50,13 @@ pub fn label_request(p: &Params) -> Result<LabelRequest> {
         flip: p.no_flip.then_some(false),
         threads: p.threads,
         concurrent_models: p.workers <= 1,
-    })
+    };
+    // A known camera height tells the labeller the floor's level (with sensor depth), as
+    // `freespace label --camera-height` does.
+    if let Some(h) = p.camera_height {
+        req.set_camera_height(h).map_err(|e| anyhow!("camera_height: {e}"))?;
+    }
+    Ok(req)
 }
 
 /// The models directory the parameters name: `models`, else `$FREESPACE_MODELS`, else
@@ -501,5 +508,21 @@ pub fn frame_outputs(
         plane: ground.map(|g| (g.frame.source, g.decision)),
         notes,
         stages,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `camera_height` reaches the labeller as `label --camera-height` does; a bad one is an error.
+    #[test]
+    fn the_camera_height_is_the_labellers_floor_level() {
+        let none = label_request(&Params::default()).unwrap();
+        assert!(none.params.is_none());
+        let r = label_request(&Params { camera_height: Some(0.45), ..Params::default() }).unwrap();
+        let h = r.params.as_ref().and_then(|v| v["ground"]["camera_height_m"].as_f64()).unwrap();
+        assert!((h - 0.45).abs() < 1e-6, "{h}");
+        assert!(label_request(&Params { camera_height: Some(-1.0), ..Params::default() }).is_err());
     }
 }
