@@ -98,3 +98,36 @@ pub fn install(
     }
     Ok(dest)
 }
+
+/// The UTC calendar date and time `[year, month, day, hour, minute, second]` of now, for the
+/// dates in provenance files and model names (H. Hinnant's civil-from-days algorithm).
+pub fn utc_now() -> [i64; 6] {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs()) as i64;
+    civil_utc(secs)
+}
+
+/// [`utc_now`] of `secs` seconds since 1970-01-01T00:00:00Z.
+pub fn civil_utc(secs: i64) -> [i64; 6] {
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    [y, m, d, rem / 3600, rem / 60 % 60, rem % 60]
+}
+
+#[cfg(test)]
+mod date_tests {
+    #[test]
+    fn civil_dates() {
+        assert_eq!(super::civil_utc(0), [1970, 1, 1, 0, 0, 0]);
+        // 2026-12-22T12:34:56Z and a leap day.
+        assert_eq!(super::civil_utc(1_797_942_896), [2026, 12, 22, 12, 34, 56]);
+        assert_eq!(super::civil_utc(951_782_400), [2000, 2, 29, 0, 0, 0]);
+    }
+}

@@ -65,7 +65,7 @@ pub use freespace_train::trainer::{EpochReport, Summary};
 pub use freespace_train::TrainError;
 
 mod install;
-pub use install::{check_writable, install, InstallError};
+pub use install::{check_writable, civil_utc, install, utc_now, InstallError};
 
 /// Why a recipe could not run, in the user's terms (the settings are named as `freespace
 /// train`'s flags, which map one to one onto [`Recipe`]'s fields).

@@ -5,7 +5,7 @@
 //! Needs the installed models (the teacher's, the recipe's features model and the default
 //! segmenter); skips with a message when they are absent.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -13,43 +13,12 @@ use freespace_core::drive::{Drive, DriveParams, Event};
 use freespace_core::image::{Mask, RgbImage};
 use freespace_core::metrics::confusion;
 use freespace_labeller::models::SegmenterModel;
-use freespace_labeller::runtime::SessionConfig;
-use freespace_logs::msgs::LaserScan;
 use freespace_ros2::learn::{LearnConfig, LearnPaths, Learner};
 use freespace_ros2::params::{Method, Params};
 use freespace_ros2::process::Engine;
 
-const SEGMENTER: &str = "deeplabv3_ade20k_walkable_257x193";
-
-fn real_models() -> Option<PathBuf> {
-    let dir = freespace_labeller::models::default_models_dir();
-    let need = [SEGMENTER, "deeplabv3_ade20k_features", "deeplabv3_ade20k"];
-    if need.iter().all(|m| dir.join(m).join("manifest.toml").is_file()) {
-        Some(dir)
-    } else {
-        eprintln!("SKIP: the models {need:?} are not installed in {} (run scripts/setup.sh)", dir.display());
-        None
-    }
-}
-
-/// A models directory of links to the installed models, which the learner may install into.
-fn linked_models(real: &Path, dir: &Path) {
-    for e in std::fs::read_dir(real).unwrap() {
-        let e = e.unwrap();
-        if e.path().join("manifest.toml").is_file() {
-            std::os::unix::fs::symlink(e.path(), dir.join(e.file_name())).unwrap();
-        }
-    }
-}
-
-fn session() -> SessionConfig {
-    SessionConfig { spinning: false, ..SessionConfig::with_threads(1) }
-}
-
-fn scan_of(d: &Drive, i: usize) -> Option<LaserScan> {
-    let s = d.scan(i)?;
-    Some(LaserScan { stamp: s.stamp_ns, angle_min: Drive::laser_angle_min(), angle_increment: Drive::laser_angle_increment(), range_min: 0.05, range_max: 25.0, ranges: s.ranges })
-}
+mod drive_common;
+use drive_common::{linked_models, real_models, scan_of, session, SEGMENTER};
 
 fn mean_iou(model: &Path, frames: &[(RgbImage, Mask)]) -> f64 {
     let mut s = SegmenterModel::open(model, &session()).unwrap();
@@ -71,7 +40,7 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 /// drive's exact masks the learned segmenter beats the initial one.
 #[test]
 fn the_node_learns_the_building_it_drives_through() {
-    let Some(real) = real_models() else { return };
+    let Some(real) = real_models(&["deeplabv3_ade20k"]) else { return };
     let tmp = tempfile::tempdir().unwrap();
     let models = tmp.path().join("models");
     std::fs::create_dir(&models).unwrap();

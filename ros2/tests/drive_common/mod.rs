@@ -1,0 +1,53 @@
+//! What the `--learn` tests share: the installed models (or a skip), a models directory the
+//! learner may install into, the simulated drive's laser scans, one-thread sessions.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use freespace_core::drive::Drive;
+use freespace_labeller::runtime::SessionConfig;
+use freespace_logs::msgs::LaserScan;
+
+/// The fresh install's default segmenter, the live one at start.
+pub const SEGMENTER: &str = "deeplabv3_ade20k_walkable_257x193";
+
+/// The installed models directory when it holds `need` (and the segmenter and the recipe's
+/// features model); else prints why the test skips.
+pub fn real_models(need: &[&str]) -> Option<PathBuf> {
+    let dir = freespace_labeller::models::default_models_dir();
+    let all: Vec<&str> = [SEGMENTER, "deeplabv3_ade20k_features"].iter().chain(need).copied().collect();
+    if all.iter().all(|m| dir.join(m).join("manifest.toml").is_file()) {
+        Some(dir)
+    } else {
+        eprintln!("SKIP: the models {all:?} are not installed in {} (run scripts/setup.sh)", dir.display());
+        None
+    }
+}
+
+/// A models directory of links to the installed models, which the learner may install into.
+pub fn linked_models(real: &Path, dir: &Path) {
+    for e in std::fs::read_dir(real).unwrap() {
+        let e = e.unwrap();
+        if e.path().join("manifest.toml").is_file() {
+            std::os::unix::fs::symlink(e.path(), dir.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+/// One ONNX Runtime thread, no spinning.
+pub fn session() -> SessionConfig {
+    SessionConfig { spinning: false, ..SessionConfig::with_threads(1) }
+}
+
+/// Scan `i` of the drive as the node hands it to the learner.
+pub fn scan_of(d: &Drive, i: usize) -> Option<LaserScan> {
+    let s = d.scan(i)?;
+    Some(LaserScan { stamp: s.stamp_ns, angle_min: Drive::laser_angle_min(), angle_increment: Drive::laser_angle_increment(), range_min: 0.05, range_max: 25.0, ranges: s.ranges })
+}
+
+/// This process's resident memory, MB (`/proc/self/status`).
+pub fn rss_mb() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1024.0
+}
