@@ -483,7 +483,9 @@ fn shared_deeplab_prior_twin_equals_the_prior_and_runs_at_a_landscape_size() {
     let first = crate::import::derive_realtime_priors(models).unwrap();
     assert!(first.iter().any(|l| l.contains(&folder) && l.contains("385x289")), "{first:?}");
     let again = crate::import::derive_realtime_priors(models).unwrap();
-    assert_eq!(again, vec![format!("  {folder}: present")]);
+    // Written once: the twin is present, its int8 twin (when the prior has one) up to date.
+    assert_eq!(again.first(), Some(&format!("  {folder}: present")), "{again:?}");
+    assert!(again[1..].iter().all(|l| l.contains("_int8") && l.contains("up to date")), "{again:?}");
     let mut rt = SemanticPriorModel::open(&models.join(&folder), &sc).unwrap();
     let scene = freespace_core::scene::render(&freespace_core::scene::SceneParams::default());
     let pr = rt.predict(&scene.rgb).unwrap().probability;
