@@ -37,6 +37,7 @@ use freespace_logs::PositivesConfig;
 use freespace_recipe::{InFolder, Progress, Recipe, Sample, Schedule};
 
 use crate::process::Engine;
+use crate::stats::Stats;
 
 /// What the learner does and how much it keeps.
 #[derive(Debug, Clone)]
@@ -133,10 +134,6 @@ impl LearnStats {
         s.live_iou_milli.store(-1, Ordering::Relaxed);
         s.candidate_iou_milli.store(-1, Ordering::Relaxed);
         s
-    }
-
-    fn inc(c: &AtomicU64) {
-        c.fetch_add(1, Ordering::Relaxed);
     }
 
     /// The counters as `(name, value)` pairs, in a fixed order (names as `/metrics` shows
@@ -280,15 +277,15 @@ impl Learner {
         let mut woke = false;
         for (stamp, rgb, d) in decided {
             if d.positive {
-                LearnStats::inc(&self.stats.positives);
+                Stats::inc(&self.stats.positives);
                 if g.queue.len() >= self.queue_cap {
                     g.queue.pop_front();
-                    LearnStats::inc(&self.stats.queue_dropped);
+                    Stats::inc(&self.stats.queue_dropped);
                 }
                 g.queue.push_back((stamp, rgb));
                 woke = true;
             } else {
-                LearnStats::inc(&self.stats.unlabelled);
+                Stats::inc(&self.stats.unlabelled);
             }
         }
         drop(g);
@@ -305,7 +302,7 @@ impl Learner {
     /// A camera frame (the node's decoded input). Copied only when the selector keeps it
     /// (at most one per [`OnlineLimits::min_interval_s`]).
     pub fn frame(&self, stamp_ns: i64, rgb: &RgbImage) {
-        LearnStats::inc(&self.stats.frames_offered);
+        Stats::inc(&self.stats.frames_offered);
         self.with(|g| {
             Self::saw(g, stamp_ns);
             if g.sel.would_keep(stamp_ns) {
@@ -391,7 +388,7 @@ impl Worker {
             Ok(t) => t,
             Err(e) => {
                 (self.log)(format!("learn: the teacher could not load, learning is off: {e:#}"));
-                LearnStats::inc(&self.stats.failed);
+                Stats::inc(&self.stats.failed);
                 return;
             }
         };
@@ -409,7 +406,7 @@ impl Worker {
                 Ok(l) => {
                     let kept = self.shrink(stamp, &rgb, &l.mask, l.score.as_deref());
                     self.keep(kept);
-                    LearnStats::inc(&self.stats.labelled);
+                    Stats::inc(&self.stats.labelled);
                     self.new_since_round += 1;
                 }
                 Err(e) => {
@@ -447,25 +444,8 @@ impl Worker {
         let f = (long / self.cfg.store_long_side.max(16)).max(1);
         let d = Decimation::cropping(rgb.width(), rgb.height(), f).unwrap_or(Decimation { factor: 1, input: (rgb.width(), rgb.height()), output: (rgb.width(), rgb.height()) });
         let (ow, oh) = d.output;
-        // Colours: the block's mean (a box filter, as a camera at the lower resolution sees).
-        let mut data = Vec::with_capacity(ow * oh * 3);
-        let src = rgb.as_raw();
-        for j in 0..oh {
-            for i in 0..ow {
-                let mut acc = [0u32; 3];
-                for y in j * f..(j + 1) * f {
-                    for x in i * f..(i + 1) * f {
-                        let o = (y * rgb.width() + x) * 3;
-                        for c in 0..3 {
-                            acc[c] += src[o + c] as u32;
-                        }
-                    }
-                }
-                let n = (f * f) as u32;
-                data.extend(acc.iter().map(|a| ((a + n / 2) / n) as u8));
-            }
-        }
-        let small = RgbImage::from_raw(ow, oh, data).unwrap_or_else(|_| RgbImage::new(ow, oh));
+        // Colours area-averaged (the labeller's resize); the mask and confidence at block centres.
+        let small = freespace_labeller::models::preprocess::resize_rgb(rgb, ow, oh);
         let same = mask.width() == rgb.width() && mask.height() == rgb.height();
         let free = if same { d.sample(mask.as_slice()) } else { vec![false; ow * oh] };
         let confidence = score.filter(|s| same && s.len() == mask.as_slice().len()).map(|s| d.sample(s));
@@ -486,11 +466,11 @@ impl Worker {
             Ok(line) => (self.log)(format!("learn: round {round} ({:.0} s): {line}", t0.elapsed().as_secs_f64())),
             Err(e) if self.stop.load(Ordering::Acquire) => (self.log)(format!("learn: round {round} stopped: {e:#}")),
             Err(e) => {
-                LearnStats::inc(&self.stats.failed);
+                Stats::inc(&self.stats.failed);
                 (self.log)(format!("learn: round {round} failed: {e:#}"));
             }
         }
-        LearnStats::inc(&self.stats.rounds);
+        Stats::inc(&self.stats.rounds);
     }
 
     fn round_inner(&self, round: usize, train: &[&Kept], hold: &[&Kept]) -> Result<String> {
@@ -509,7 +489,7 @@ impl Worker {
                 cancel.store(true, Ordering::Release);
             }
             if let Progress::Epoch(_) = p {
-                LearnStats::inc(&stats.epochs);
+                Stats::inc(&stats.epochs);
             }
         };
         let trained = self.cfg.recipe.train_in(&self.paths.models_dir, &work, &samples, &opts, &mut on).map_err(|e| anyhow!("training: {e}"))?;
@@ -526,7 +506,7 @@ impl Worker {
         }
         let live_name = live_folder.as_ref().and_then(|f| f.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "none".into());
         if candidate + 1e-9 < live - self.cfg.margin {
-            LearnStats::inc(&self.stats.rejected);
+            Stats::inc(&self.stats.rejected);
             return Ok(format!(
                 "the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {live:.3}: kept out ({})",
                 hold.len(),
@@ -550,7 +530,7 @@ impl Worker {
         });
         let installed = freespace_recipe::install(trained.folder(), &self.paths.models_dir, &name, &provenance).map_err(|e| anyhow!("installing: {e}"))?;
         self.live.set(installed.clone());
-        LearnStats::inc(&self.stats.swaps);
+        Stats::inc(&self.stats.swaps);
         Ok(format!(
             "the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {}: installed {} and live",
             hold.len(),

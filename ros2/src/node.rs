@@ -798,24 +798,23 @@ pub fn run(config: &NodeConfig, stop: &AtomicBool, stats: &Arc<Stats>, ready: Op
         None
     };
     // `learn`: the wheels and the laser for the paper's rules.
-    let resolver_learn = config.resolver();
     let mut odom_sub: Option<Subscription<msg::Odometry>> = None;
     let mut joint_sub: Option<Subscription<msg::JointState>> = None;
     let mut scan_sub: Option<Subscription<msg::LaserScan>> = None;
     if p.learn {
         match &p.joint_states_topic {
             Some(j) => {
-                let name = resolver_learn.topic(j);
+                let name = resolver.topic(j);
                 let t = topic(&mut node, &name, msg::types::JOINT_STATE, &in_qos)?;
                 joint_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
             }
             None => {
-                let name = resolver_learn.topic(&p.odom_topic);
+                let name = resolver.topic(&p.odom_topic);
                 let t = topic(&mut node, &name, msg::types::ODOMETRY, &in_qos)?;
                 odom_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
             }
         }
-        let name = resolver_learn.topic(&p.scan_topic);
+        let name = resolver.topic(&p.scan_topic);
         let t = topic(&mut node, &name, msg::types::LASER_SCAN, &in_qos)?;
         scan_sub = Some(node.create_subscription(&t, None).map_err(|e| anyhow!("subscribing {name}: {e:?}"))?);
     }

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use freespace_core::drive::{Drive, DriveParams, Event};
+use freespace_core::drive::{Drive, DriveParams};
 use freespace_core::image::{Mask, RgbImage};
 use freespace_core::metrics::confusion;
 use freespace_labeller::models::SegmenterModel;
@@ -18,7 +18,7 @@ use freespace_ros2::params::{Method, Params};
 use freespace_ros2::process::Engine;
 
 mod drive_common;
-use drive_common::{linked_models, real_models, scan_of, session, SEGMENTER};
+use drive_common::{feed, linked_models, real_models, session, SEGMENTER};
 
 fn mean_iou(model: &Path, frames: &[(RgbImage, Mask)]) -> f64 {
     let mut s = SegmenterModel::open(model, &session()).unwrap();
@@ -67,26 +67,19 @@ fn the_node_learns_the_building_it_drives_through() {
     let mut latencies = Vec::new();
     let mut eval: Vec<(RgbImage, Mask)> = Vec::new();
     for ev in drive.events() {
-        match ev {
-            Event::Odom(i) => {
-                let o = drive.odometry()[i];
-                learner.odometry(o.stamp_ns, o.v, o.omega);
+        if let Some(i) = feed(&learner, &drive, ev) {
+            let f = drive.frame(i).unwrap();
+            learner.frame(f.stamp_ns, &f.scene.rgb);
+            let t0 = Instant::now();
+            let _ = live.predict(&f.scene.rgb).unwrap();
+            latencies.push(t0.elapsed().as_secs_f64() * 1e3);
+            if i % 5 == 2 {
+                eval.push((f.scene.rgb.clone(), f.scene.free.clone()));
             }
-            Event::Scan(i) => learner.laser(&scan_of(&drive, i).unwrap()),
-            Event::Frame(i) => {
-                let f = drive.frame(i).unwrap();
-                learner.frame(f.stamp_ns, &f.scene.rgb);
-                let t0 = Instant::now();
-                let _ = live.predict(&f.scene.rgb).unwrap();
-                latencies.push(t0.elapsed().as_secs_f64() * 1e3);
-                if i % 5 == 2 {
-                    eval.push((f.scene.rgb.clone(), f.scene.free.clone()));
-                }
-                if learner.live().generation() != generation {
-                    let (g, folder) = learner.live().current();
-                    live = SegmenterModel::open(folder.as_ref().unwrap(), &session()).unwrap();
-                    generation = g;
-                }
+            if learner.live().generation() != generation {
+                let (g, folder) = learner.live().current();
+                live = SegmenterModel::open(folder.as_ref().unwrap(), &session()).unwrap();
+                generation = g;
             }
         }
     }

@@ -3,13 +3,13 @@
 
 use std::sync::Arc;
 
-use freespace_core::drive::{Drive, DriveParams, Event};
+use freespace_core::drive::{Drive, DriveParams};
 use freespace_labeller::models::SegmenterModel;
 use freespace_ros2::learn::{LearnConfig, LearnPaths, Learner};
 use freespace_ros2::process::Engine;
 
 mod drive_common;
-use drive_common::{linked_models, real_models, rss_mb, scan_of, session, SEGMENTER};
+use drive_common::{feed, linked_models, real_models, rss_mb, session, SEGMENTER};
 
 /// A long drive with a teacher that never catches up (the queue and the kept frames bounded,
 /// no training): the learner's memory stays flat.
@@ -36,21 +36,14 @@ fn memory_stays_bounded_over_a_long_drive() {
     let n = drive.frame_count();
     let mut rss = Vec::new();
     for ev in drive.events() {
-        match ev {
-            Event::Odom(i) => {
-                let o = drive.odometry()[i];
-                learner.odometry(o.stamp_ns, o.v, o.omega);
+        if let Some(i) = feed(&learner, &drive, ev) {
+            let f = drive.frame(i).unwrap();
+            learner.frame(f.stamp_ns, &f.scene.rgb);
+            if i == n / 3 || i + 1 == n {
+                rss.push(rss_mb());
             }
-            Event::Scan(i) => learner.laser(&scan_of(&drive, i).unwrap()),
-            Event::Frame(i) => {
-                let f = drive.frame(i).unwrap();
-                learner.frame(f.stamp_ns, &f.scene.rgb);
-                if i == n / 3 || i + 1 == n {
-                    rss.push(rss_mb());
-                }
-                let (pending, queued) = learner.backlog();
-                assert!(pending <= 16 && queued <= 8, "{pending} pending, {queued} queued");
-            }
+            let (pending, queued) = learner.backlog();
+            assert!(pending <= 16 && queued <= 8, "{pending} pending, {queued} queued");
         }
     }
     let values = learner.stats().values();

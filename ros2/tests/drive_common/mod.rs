@@ -5,9 +5,10 @@
 
 use std::path::{Path, PathBuf};
 
-use freespace_core::drive::Drive;
+use freespace_core::drive::{Drive, Event};
 use freespace_labeller::runtime::SessionConfig;
 use freespace_logs::msgs::LaserScan;
+use freespace_ros2::learn::Learner;
 
 /// The fresh install's default segmenter, the live one at start.
 pub const SEGMENTER: &str = "deeplabv3_ade20k_walkable_257x193";
@@ -50,4 +51,21 @@ pub fn scan_of(d: &Drive, i: usize) -> Option<LaserScan> {
 pub fn rss_mb() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0) / 1024.0
+}
+
+/// Gives one drive event to the learner as the node would: odometry and scans directly; a
+/// frame's index is returned for the caller to render and hand over.
+pub fn feed(learner: &Learner, drive: &Drive, ev: Event) -> Option<usize> {
+    match ev {
+        Event::Odom(i) => {
+            let o = drive.odometry()[i];
+            learner.odometry(o.stamp_ns, o.v, o.omega);
+            None
+        }
+        Event::Scan(i) => {
+            learner.laser(&scan_of(drive, i).expect("the drive's own scan index"));
+            None
+        }
+        Event::Frame(i) => Some(i),
+    }
 }
