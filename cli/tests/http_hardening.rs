@@ -262,6 +262,68 @@ fn the_request_timeout_bounds_a_trickled_upload_too() {
     assert!(j["message"].as_str().is_some_and(|m| m.contains("still arriving")), "{j}");
 }
 
+/// Opens `cap` connections the server has all accepted: `cap - 1` idle ones and a kept-alive
+/// probe that saw `freespace_connections_open` equal `cap` on `/metrics`. Retries from scratch
+/// while a slot is still held by an earlier, already-closed connection (the server then refuses
+/// one of ours with a 503 and closes it).
+fn hold_all_slots(s: &Server, cap: usize) -> (Vec<TcpStream>, TcpStream) {
+    let t0 = Instant::now();
+    loop {
+        assert!(t0.elapsed() < PATIENCE, "timed out after {PATIENCE:?} holding {cap} connections");
+        let held: Vec<TcpStream> = (1..cap).map(|_| connect(s.addr)).collect();
+        let mut probe = connect(s.addr);
+        let mut all_ours = false;
+        let probe_t0 = Instant::now();
+        while probe_t0.elapsed() < Duration::from_secs(5) {
+            let Some(open) = probe_open_connections(&mut probe) else { break };
+            if open == cap as f64 {
+                // Ours only if none of the idle ones was refused (a refused one has a 503 to
+                // read and is closed; an accepted idle one has nothing to read yet).
+                all_ours = held.iter().all(|h| {
+                    let _ = h.set_nonblocking(true);
+                    let alive = matches!(h.peek(&mut [0u8; 1]), Err(e) if e.kind() == ErrorKind::WouldBlock);
+                    let _ = h.set_nonblocking(false);
+                    alive
+                });
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if all_ours {
+            return (held, probe);
+        }
+        drop(held);
+        drop(probe);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// `freespace_connections_open` as the server reports it on this kept-alive connection, or
+/// `None` when the server refused or closed it.
+fn probe_open_connections(probe: &mut TcpStream) -> Option<f64> {
+    probe.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\n\r\n").ok()?;
+    let _ = probe.set_read_timeout(Some(PATIENCE));
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        match probe.read(&mut b) {
+            Ok(1) => head.push(b[0]),
+            _ => return None,
+        }
+    }
+    let head = String::from_utf8_lossy(&head).to_string();
+    if !head.starts_with("HTTP/1.1 200") {
+        return None;
+    }
+    let len: usize = head.lines().find_map(|l| {
+        let (k, v) = l.split_once(':')?;
+        k.eq_ignore_ascii_case("content-length").then(|| v.trim().parse().ok())?
+    })?;
+    let mut body = vec![0u8; len];
+    probe.read_exact(&mut body).ok()?;
+    metric(&String::from_utf8_lossy(&body), "freespace_connections_open")
+}
+
 #[test]
 fn connections_beyond_the_cap_get_503_and_are_closed_at_once() {
     let s = start_env(
@@ -274,13 +336,10 @@ fn connections_beyond_the_cap_get_503_and_are_closed_at_once() {
         ],
     );
     // Two idle connections and a kept-alive third that asks /metrics until the server reports
-    // all three accepted: then the cap is reached.
-    let held: Vec<TcpStream> = (0..2).map(|_| connect(s.addr)).collect();
-    let mut probe = connect(s.addr);
-    wait_until("freespace_connections_open 3 on /metrics", || {
-        probe.write_all(b"GET /metrics HTTP/1.1\r\nHost: t\r\n\r\n").expect("write");
-        metric(&read_response(&mut probe).1, "freespace_connections_open") == Some(3.0)
-    });
+    // all three accepted: then the cap is reached. The start-up readiness poll's connection may
+    // still hold a slot for a moment after it closed, and then one of ours is refused: start
+    // again until the server holds exactly our three.
+    let (held, _probe) = hold_all_slots(&s, 3);
     for i in 0..2 {
         let mut c = connect(s.addr);
         let (got, closed) = read_until_closed(&mut c, PATIENCE);
@@ -292,7 +351,7 @@ fn connections_beyond_the_cap_get_503_and_are_closed_at_once() {
         assert_eq!(j["error"], "too_many_connections");
     }
     drop(held);
-    drop(probe);
+    drop(_probe);
     // Once the held ones are gone, requests are served again.
     let t0 = Instant::now();
     loop {
