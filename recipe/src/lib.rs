@@ -208,7 +208,11 @@ pub struct Recipe {
     /// deeplabv3-ade, efficientnet-lite0: first trainable backbone block (`None`: the arch's
     /// default).
     pub train_from_block: Option<usize>,
-    /// segformer-b0: Hugging Face safetensors to start from.
+    /// segformer-b0: Hugging Face safetensors to start from. frozen-head: **a warm start**, the
+    /// head to start from instead of the seed's initialisation: a segmenter folder this recipe
+    /// wrote (its [`HEAD_FILE`]) or such a head file; its head must be this recipe's (same
+    /// features model, size, output stride, head width and fit: [`Recipe::head_matches`]),
+    /// which [`Recipe::check`] verifies before any frame is read.
     pub init: Option<PathBuf>,
     /// segformer-b0 with an ADE20K `init`: keep the 150-class classifier, free space = the
     /// walkable classes' log-sum-exp.
@@ -240,6 +244,11 @@ impl Default for Recipe {
         }
     }
 }
+
+/// The file a frozen-head segmenter folder carries its trained head in (the exported best
+/// epoch's tensors, with the recipe settings that give them their meaning in the safetensors
+/// metadata under `freespace_head`), so a later run can start from it ([`Recipe::init`]).
+pub const HEAD_FILE: &str = "head.safetensors";
 
 /// Where a training run writes and how it may stop.
 #[derive(Debug, Clone, Default)]
@@ -336,6 +345,59 @@ impl Recipe {
         }
     }
 
+    /// What makes a frozen head's tensors mean the same thing in another run: the features
+    /// model, the size, the output stride, the head width and the fit (JSON, in a
+    /// [`HEAD_FILE`]'s metadata).
+    fn head_key(&self) -> String {
+        serde_json::json!({
+            "arch": self.arch.name(),
+            "features": self.features,
+            "size": self.size,
+            "output_stride": self.output_stride,
+            "head_dim": self.head_dim,
+            "fit": match self.fit { Fit::Stretch => "stretch", Fit::Letterbox => "letterbox" },
+        })
+        .to_string()
+    }
+
+    /// The head file of `init` (a segmenter folder or a head file).
+    fn head_file(init: &Path) -> PathBuf {
+        if init.is_dir() {
+            init.join(HEAD_FILE)
+        } else {
+            init.to_path_buf()
+        }
+    }
+
+    /// Whether `init` (a segmenter folder or a [`HEAD_FILE`]) holds a head of this recipe's
+    /// architecture, so that [`Recipe::init`] can warm-start from it: `Ok(())`, or why not
+    /// (no head file, a head of other settings).
+    pub fn head_matches(&self, init: &Path) -> std::result::Result<(), String> {
+        if self.arch != Arch::FrozenHead {
+            return Err(format!("a warm start needs --arch frozen-head, not {}", self.arch.name()));
+        }
+        let file = Self::head_file(init);
+        let (_, meta) = freespace_train::params::read_safetensors(&file).map_err(|e| match e {
+            TrainError::Io { .. } => format!("{} has no trained head ({HEAD_FILE}): a segmenter this recipe did not write", init.display()),
+            e => e.to_string(),
+        })?;
+        match meta.get("freespace_head") {
+            Some(k) if *k == self.head_key() => Ok(()),
+            Some(k) => Err(format!("{}: a head of other settings ({k}), this recipe's: {}", file.display(), self.head_key())),
+            None => Err(format!("{}: no `freespace_head` settings in its metadata", file.display())),
+        }
+    }
+
+    /// This recipe warm-started from the head of the segmenter folder `folder` when it is one
+    /// of this recipe's architecture ([`Recipe::head_matches`]), else `None` (train from the
+    /// seed's initialisation).
+    pub fn warm_started_from(&self, folder: &Path) -> Option<Recipe> {
+        self.head_matches(folder).ok().map(|()| Recipe {
+            init: Some(Self::head_file(folder)),
+            ..self.clone()
+        })
+    }
+
     /// Checks the settings and opens the models of `models_dir` they need, before any frame
     /// is read: a features model that cannot serve the size, a base model that is missing or
     /// not a DeepLab, settings of another arch.
@@ -375,6 +437,10 @@ impl Recipe {
                 frozen_head::check_with(&dir, self.size, output_stride(self.output_stride))?;
             if let Some(es) = self.export_size {
                 frozen_head::check_export_size(&dir, &manifest, es)?;
+            }
+            if let Some(init) = &self.init {
+                self.head_matches(init)
+                    .map_err(|e| RecipeError::Invalid(format!("--init (warm start): {e}")))?;
             }
         } else if self.export_size.is_some() || self.output_stride != 8 {
             return invalid("--export-size and --output-stride apply to --arch frozen-head".into());
@@ -613,8 +679,19 @@ impl Checked<'_> {
             "frozen head: {} trainable parameters",
             prepared.params.count_trainable()
         )));
+        if let Some(init) = &r.init {
+            // Checked in `check`: a head of these settings (a resumed run loads its own last
+            // epoch over it).
+            let file = Recipe::head_file(init);
+            trainer::load_weights(&prepared.params, &file)?;
+            on(Progress::Note(&format!("warm start from {}", file.display())));
+        }
         let summary = self.fit(&prepared.task, &prepared.params, run, on)?;
         let manifest = frozen_head::export(&prepared, &r.features, &run.out)?;
+        let head = manifest.parent().unwrap_or(Path::new(".")).join(HEAD_FILE);
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert("freespace_head".to_string(), r.head_key());
+        freespace_train::params::save_safetensors(&head, &prepared.params.to_host()?, meta)?;
         Ok((manifest, summary))
     }
 

@@ -179,6 +179,33 @@ fn train_in_a_work_folder_is_cancellable_resumable_and_reproducible() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("another recipe"), "{e}");
+    // The model folder carries its head, which a later run of the same recipe warm-starts
+    // from (its first epoch starts where this run ended: a lower loss than a cold start's);
+    // a recipe of other head settings does not, and asking it to is an error before training.
+    assert!(a.folder().join(HEAD_FILE).is_file());
+    let warm = r.warm_started_from(a.folder()).expect("a head of the same recipe");
+    assert_eq!(warm.init.as_deref(), Some(a.folder().join(HEAD_FILE).as_path()));
+    let first_loss = |rec: &Recipe, dir: &str| {
+        let mut loss = Vec::new();
+        rec.train_in(&models, &t.path().join(dir), &data, &opts, &mut |p| {
+            if let Progress::Epoch(e) = p {
+                loss.push(e.loss)
+            }
+        })
+        .unwrap();
+        loss[0]
+    };
+    let (cold, warm_loss) = (first_loss(&r, "cold"), first_loss(&warm, "warm"));
+    assert!(warm_loss < cold, "warm start: first epoch loss {warm_loss} vs cold {cold}");
+    let wider = Recipe { head_dim: 8, ..r.clone() };
+    assert!(wider.warm_started_from(a.folder()).is_none());
+    assert!(r.warm_started_from(t.path()).is_none(), "a folder without a head");
+    let e = Recipe { init: Some(a.folder().to_path_buf()), ..wider }
+        .check(&models)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("warm start") && e.contains("other settings"), "{e}");
     // Installed with its provenance; a models directory that cannot be written is an error
     // naming it.
     let dest = install(a.folder(), &models, "student", &serde_json::json!({"frames": 5})).unwrap();
