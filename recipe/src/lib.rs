@@ -20,6 +20,10 @@
 //!    cancel) and a progress callback ([`Progress`]) returns a [`Trained`] model folder;
 //! 4. [`install`] copies a trained folder into a models directory with a provenance file.
 //!
+//! A frozen-head folder carries its head ([`HEAD_FILE`]), so a later run can start from it
+//! instead of the seed's initialisation ([`Recipe::warm_started_from`], [`Recipe::init`]): the
+//! node's learner does so across its rounds.
+//!
 //! [`Recipe::train_in`] does 1 and 3 in a work folder: it resumes from the folder's last
 //! finished epoch after a kill or a [`Run::cancel`], and gives the same model as an
 //! uninterrupted run.
