@@ -21,8 +21,13 @@ pub struct DaspParams {
     /// Local clustering iterations (paper: 5).
     pub iterations: usize,
     /// Half-width of a cluster's search window as a multiple of its seed radius (paper's
-    /// reference: 1.7–3; 2.0 here).
+    /// reference implementation: 3, its `LAMBDA`; 2.0 here).
     pub window_factor: f32,
+    /// Row stride of the assignment in the iterations before the last: 2 (the default) assigns
+    /// every other row there, and the centres are updated from those rows; 1 assigns every row
+    /// in every iteration, as the reference implementation does. The last iteration always
+    /// assigns every row. With `window_factor` 3 and stride 1 DASP does the reference's work.
+    pub early_row_stride: usize,
     /// Weight c of the 3-D distance against appearance (reference implementation: 0.4).
     pub spatial_weight: f32,
     /// Share nw of the normal term within appearance (reference implementation: 0.2).
@@ -40,6 +45,7 @@ impl Default for DaspParams {
             target_count: None,
             iterations: 5,
             window_factor: 2.0,
+            early_row_stride: 2,
             spatial_weight: 0.4,
             normal_weight: 0.2,
             min_tilt_cos: 0.174,
@@ -478,10 +484,10 @@ fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &D
     let mut row_windows: Vec<u32> = Vec::new();
     let feat: [&[f32]; 9] = [&cloud.x, &cloud.y, &cloud.z, &cr, &cg, &cb, &cloud.nx, &cloud.ny, &cloud.nz];
     for it in 0..iterations {
-        // Iterations before the last assign every other row only: the centre updates are
-        // statistically the same from half the pixels, and clustering costs 40 % less. The last
-        // iteration assigns every pixel.
-        let stride = if it + 1 < iterations { 2 } else { 1 };
+        // Iterations before the last assign every `early_row_stride`-th row only (2 by default:
+        // the centre updates are statistically the same from half the pixels, and clustering
+        // costs 40 % less). The last iteration assigns every pixel.
+        let stride = if it + 1 < iterations { p.early_row_stride.max(1) } else { 1 };
         windows.clear();
         for (k, ct) in centres.iter().enumerate() {
             let rad = (p.window_factor * ct.radius_px).max(2.0);
@@ -756,6 +762,27 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_references_work_gives_valid_superpixels_near_the_default() {
+        // Window 3 radii, every row in every iteration (the reference's work), and a zero
+        // stride (taken as 1): full coverage, connected labels, about the same count.
+        let (w, h) = (160, 120);
+        let depth: Vec<f32> = (0..w * h).map(|i| if i % w < w / 2 { 1.0 } else { 2.5 }).collect();
+        let d = DepthMap::from_raw(w, h, depth, DepthScale::Metric).unwrap();
+        let (rgb, k) = (textured(w, h, 11), Intrinsics::kinect_like(w, h));
+        let base = DaspParams { target_count: Some(150), ..Default::default() };
+        let a = dasp(&rgb, &d, &k, &base).unwrap();
+        for (wf, stride) in [(3.0, 1), (2.0, 0), (3.0, 2)] {
+            let b = dasp(&rgb, &d, &k, &DaspParams { window_factor: wf, early_row_stride: stride, ..base }).unwrap();
+            assert_valid(&b);
+            assert_eq!(b.seeds.len(), a.seeds.len(), "the work does not change the seeds");
+            assert!((b.len() as f32 / a.len() as f32 - 1.0).abs() < 0.2, "{} against {}", b.len(), a.len());
+        }
+        let one = DaspParams { early_row_stride: 1, ..base };
+        let zero = DaspParams { early_row_stride: 0, ..base };
+        assert_eq!(dasp(&rgb, &d, &k, &one).unwrap().labels, dasp(&rgb, &d, &k, &zero).unwrap().labels);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! Free-space segmentation metrics: per-image confusion counts (free space is the positive
-//! class), IoU / precision / recall / F1 / accuracy, and dataset summaries.
+//! class), IoU / precision / recall / F1 / accuracy, and dataset summaries. Superpixel quality
+//! against ground-truth regions (boundary recall, undersegmentation error) is in [`segmentation`].
 //!
 //! Empty-case convention, shared by every ratio: when a ratio's denominator is zero it is
 //! `1.0` if the prediction agrees with the ground truth on every counted pixel
@@ -13,6 +14,8 @@ use std::ops::{Add, AddAssign};
 use serde::{Deserialize, Serialize};
 
 use crate::image::{check_same_size, ImageError, Mask};
+
+pub mod segmentation;
 
 /// Pixel counts of a predicted free-space mask against ground truth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
