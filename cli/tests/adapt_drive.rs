@@ -1,11 +1,17 @@
-//! `freespace adapt` on the simulated drive (`freespace sim-drive`, seed 0, 2 minutes at 2 Hz):
-//! the positives by the paper's rules, the teacher, the deployed recipe, installed; scored on
-//! the drive's exact free-space masks (`/sim/free_mask`, extracted for the same positives).
-//! Measured 2026-12-22 (docs/results.md, "Adapt"): student 0.982, initial segmenter 0.985,
-//! teacher 0.914 on the 52 positives. The assertions hold that measurement with a margin: the
-//! student beats its teacher by at least 0.03 and is not more than 0.01 below the initial
-//! segmenter (these floors are no news to it). Needs the installed models (scripts/setup.sh);
-//! skips with a message without them or without ONNX Runtime.
+//! `freespace adapt` on the simulated drive (`freespace sim-drive`, seed 1, 2 minutes at 2 Hz,
+//! 320×240): the positives by the paper's rules, the teacher, the deployed recipe, installed;
+//! scored on the drive's exact free-space masks (`/sim/free_mask`, extracted for the same
+//! positives).
+//!
+//! The drive is one where adaptation matters: the unfamiliar floors are drawn by the seed (one
+//! of four kinds in saturated colours), and the initial segmenter (the ADE20K walkable classes)
+//! already knows some of them: seed 0's green studded rubber, the drive this test used before,
+//! scored 0.985 and left nothing to learn (student 0.982). Seed 1's red terrazzo with contrasting
+//! chips is one it gets wrong (docs/results.md, "Adapt": the survey over seeds 0–30).
+//! Measured 2026-12-22: student 0.979, initial segmenter 0.847, teacher 0.894 on the 57
+//! positives. The assertions hold that measurement with a margin: the student beats the
+//! initial segmenter by at least 0.08 and its teacher by at least 0.03. Needs the installed
+//! models (scripts/setup.sh); skips with a message without them or without ONNX Runtime.
 
 use std::path::Path;
 use std::process::Command;
@@ -26,8 +32,8 @@ fn s(p: &Path) -> String {
 }
 
 #[test]
-fn adapt_on_the_simulated_drive_beats_its_teacher_on_the_exact_masks() {
-    let name = "adapt_on_the_simulated_drive_beats_its_teacher_on_the_exact_masks";
+fn adapt_on_the_simulated_drive_beats_the_initial_segmenter_and_its_teacher_on_the_exact_masks() {
+    let name = "adapt_on_the_simulated_drive_beats_the_initial_segmenter_and_its_teacher_on_the_exact_masks";
     if !freespace_labeller::runtime::available_or_skip(name) {
         return;
     }
@@ -39,7 +45,7 @@ fn adapt_on_the_simulated_drive_beats_its_teacher_on_the_exact_masks() {
     }
     let t = tempfile::tempdir().expect("tmp");
     let log = t.path().join("drive.mcap");
-    run(&["sim-drive", "--out", &s(&log), "--seed", "0", "--minutes", "2", "--camera-hz", "2"]);
+    run(&["sim-drive", "--out", &s(&log), "--seed", "1", "--minutes", "2", "--camera-hz", "2", "--width", "320", "--height", "240"]);
     // The exact masks of the same positives: the rules depend on odometry and laser only.
     let gtpos = t.path().join("gtpos");
     run(&["positives", &s(&log), "--image-topic", "/sim/free_mask", "--wheel-topic", "/odom", "--laser-topic", "/scan", "--out", &s(&gtpos), "-q"]);
@@ -71,5 +77,5 @@ fn adapt_on_the_simulated_drive_beats_its_teacher_on_the_exact_masks() {
     );
     assert!(g["frames"].as_u64().is_some_and(|n| n >= 30), "{g}");
     assert!(student >= teacher + 0.03, "student {student:.3} vs teacher {teacher:.3}");
-    assert!(student >= initial - 0.01, "student {student:.3} vs initial segmenter {initial:.3}");
+    assert!(student >= initial + 0.08, "student {student:.3} vs initial segmenter {initial:.3}");
 }
