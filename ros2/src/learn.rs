@@ -69,6 +69,14 @@ pub struct LearnConfig {
     /// student below the initial segmenter on the held-out positives, 0.457 vs 0.587 against
     /// the teacher, where 20 gave 0.695; `ros2/README.md`, "Learning online").
     pub recipe: Recipe,
+    /// Warm start: when the live segmenter is a head of [`LearnConfig::recipe`]'s architecture
+    /// (a student of an earlier round, or of an earlier session installed in the models
+    /// directory), the next student starts from its head ([`Recipe::warm_started_from`])
+    /// instead of the seed's initialisation, and trains [`LearnConfig::warm_epochs`]. Default
+    /// true.
+    pub warm_start: bool,
+    /// Epochs of a warm-started round (default 6, the deployed recipe's).
+    pub warm_epochs: usize,
     /// Frames and masks are kept with this long side, pixels (default 320; the recipe trains
     /// at 257²).
     pub store_long_side: usize,
@@ -89,6 +97,8 @@ impl Default for LearnConfig {
             min_holdout: 4,
             margin: 0.0,
             recipe: Recipe { schedule: Schedule { epochs: 20, ..Schedule::default() }, ..Recipe::default() },
+            warm_start: true,
+            warm_epochs: 6,
             store_long_side: 320,
             prefix: "learned".into(),
         }
@@ -126,6 +136,12 @@ pub struct LearnStats {
     pub candidate_iou_milli: AtomicI64,
     /// Held-out frames at the last round.
     pub holdout_frames: AtomicU64,
+    /// Rounds that started from the live segmenter's head ([`LearnConfig::warm_start`]).
+    pub warm_rounds: AtomicU64,
+    /// Training time of the last round (caching the features, the epochs, the export), ms.
+    pub last_train_ms: AtomicU64,
+    /// 1 while a round is due or trains and is scored, else 0.
+    pub training: AtomicU64,
 }
 
 impl LearnStats {
@@ -161,6 +177,9 @@ impl LearnStats {
             ("rejected", g(&self.rejected)),
             ("failed", g(&self.failed)),
             ("holdout_frames", g(&self.holdout_frames)),
+            ("warm_rounds", g(&self.warm_rounds)),
+            ("last_train_s", g(&self.last_train_ms) / 1000.0),
+            ("training", g(&self.training)),
             ("live_holdout_iou", iou(&self.live_iou_milli)),
             ("candidate_holdout_iou", iou(&self.candidate_iou_milli)),
         ]
@@ -402,13 +421,19 @@ impl Worker {
                 g.queue.pop_front()
             };
             let Some((stamp, rgb)) = next else { continue };
-            match teacher.run(&rgb, None, None) {
-                Ok(l) => {
-                    let kept = self.shrink(stamp, &rgb, &l.mask, l.score.as_deref());
-                    self.keep(kept);
-                    Stats::inc(&self.stats.labelled);
-                    self.new_since_round += 1;
-                }
+            let labelled = teacher.run(&rgb, None, None).map(|l| {
+                let kept = self.shrink(stamp, &rgb, &l.mask, l.score.as_deref());
+                self.keep(kept);
+                self.new_since_round += 1;
+            });
+            // `training` goes up before the positive is counted: whoever sees every positive
+            // counted and `training` at 0 knows no round is due.
+            let due = self.new_since_round >= self.cfg.every.max(1);
+            if due {
+                self.stats.training.store(1, Ordering::Release);
+            }
+            match labelled {
+                Ok(()) => Stats::inc(&self.stats.labelled),
                 Err(e) => {
                     let n = self.stats.teacher_failed.fetch_add(1, Ordering::Relaxed) + 1;
                     if n.is_power_of_two() {
@@ -416,9 +441,10 @@ impl Worker {
                     }
                 }
             }
-            if self.new_since_round >= self.cfg.every.max(1) {
+            if due {
                 self.try_round();
             }
+            self.stats.training.store(0, Ordering::Release);
         }
     }
 
@@ -492,9 +518,22 @@ impl Worker {
                 Stats::inc(&stats.epochs);
             }
         };
-        let trained = self.cfg.recipe.train_in(&self.paths.models_dir, &work, &samples, &opts, &mut on).map_err(|e| anyhow!("training: {e}"))?;
-        let candidate = score(trained.folder(), hold)?;
         let (_, live_folder) = self.live.current();
+        // A warm start from the live segmenter's head when it is one of this recipe's.
+        let warm = live_folder.as_deref().filter(|_| self.cfg.warm_start).and_then(|f| self.cfg.recipe.warm_started_from(f));
+        let recipe = match warm {
+            Some(mut r) => {
+                r.schedule.epochs = self.cfg.warm_epochs.max(1);
+                Stats::inc(&self.stats.warm_rounds);
+                r
+            }
+            None => self.cfg.recipe.clone(),
+        };
+        let t_train = Instant::now();
+        let trained = recipe.train_in(&self.paths.models_dir, &work, &samples, &opts, &mut on).map_err(|e| anyhow!("training: {e}"))?;
+        let train_s = t_train.elapsed().as_secs_f64();
+        self.stats.last_train_ms.store((train_s * 1000.0) as u64, Ordering::Relaxed);
+        let candidate = score(trained.folder(), hold)?;
         let live = match &live_folder {
             Some(f) => score(f, hold)?,
             None => f64::NEG_INFINITY,
@@ -505,10 +544,16 @@ impl Worker {
             self.stats.live_iou_milli.store((live * 1000.0).round() as i64, Ordering::Relaxed);
         }
         let live_name = live_folder.as_ref().and_then(|f| f.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "none".into());
+        let how = format!(
+            "{} on {} positives, {} epochs in {train_s:.0} s",
+            if recipe.init.is_some() { format!("warm-started from {live_name}") } else { "from the recipe's initialisation".into() },
+            train.len(),
+            recipe.schedule.epochs
+        );
         if candidate + 1e-9 < live - self.cfg.margin {
             Stats::inc(&self.stats.rejected);
             return Ok(format!(
-                "the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {live:.3}: kept out ({})",
+                "{how}: the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {live:.3}: kept out ({})",
                 hold.len(),
                 work.display()
             ));
@@ -523,7 +568,9 @@ impl Worker {
             "first_stamp_ns": train.iter().chain(hold).map(|k| k.stamp_ns).min(),
             "last_stamp_ns": train.iter().chain(hold).map(|k| k.stamp_ns).max(),
             "teacher": "the labeller, method auto, the node's policy",
-            "recipe": serde_json::to_value(&self.cfg.recipe).unwrap_or_default(),
+            "recipe": serde_json::to_value(&recipe).unwrap_or_default(),
+            "warm_start_from": recipe.init.as_ref().map(|_| live_name.clone()),
+            "train_s": train_s,
             "rules": serde_json::to_value(&self.cfg.rules).unwrap_or_default(),
             "holdout": { "block_s": self.cfg.holdout_block_s, "every": self.cfg.holdout_every },
             "scores": { "candidate_holdout_iou": candidate, "replaced": live_name, "replaced_holdout_iou": if live.is_finite() { Some(live) } else { None } },
@@ -532,7 +579,7 @@ impl Worker {
         self.live.set(installed.clone());
         Stats::inc(&self.stats.swaps);
         Ok(format!(
-            "the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {}: installed {} and live",
+            "{how}: the student scores {candidate:.3} against the teacher on {} held-out positives, the live {live_name} {}: installed {} and live",
             hold.len(),
             if live.is_finite() { format!("{live:.3}") } else { "n/a".into() },
             installed.display()

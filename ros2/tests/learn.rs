@@ -61,8 +61,17 @@ fn the_node_learns_the_building_it_drives_through() {
     )
     .unwrap();
 
-    // The live path: every frame through the live segmenter, swapped between frames.
+    // The live path without learning first, on the same frames (the baseline of the latency
+    // while learning below; reported, not asserted).
     let mut live = SegmenterModel::open(&initial, &session()).unwrap();
+    let mut alone = Vec::new();
+    for i in 0..drive.frame_count() {
+        let f = drive.frame(i).unwrap();
+        let t0 = Instant::now();
+        let _ = live.predict(&f.scene.rgb).unwrap();
+        alone.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    // The live path: every frame through the live segmenter, swapped between frames.
     let mut generation = 0;
     let mut latencies = Vec::new();
     let mut eval: Vec<(RgbImage, Mask)> = Vec::new();
@@ -108,6 +117,7 @@ fn the_node_learns_the_building_it_drives_through() {
     let after = mean_iou(&learned, &eval);
     let p50 = percentile(&mut latencies.clone(), 0.5);
     let p95 = percentile(&mut latencies, 0.95);
-    eprintln!("exact masks of {} drive frames: initial {before:.3}, learned {after:.3}; live path p50 {p50:.1} ms, p95 {p95:.1} ms while learning", eval.len());
+    let (a50, a95) = (percentile(&mut alone.clone(), 0.5), percentile(&mut alone, 0.95));
+    eprintln!("exact masks of {} drive frames: initial {before:.3}, learned {after:.3}; live path p50 {p50:.1} ms, p95 {p95:.1} ms while learning (without learning: p50 {a50:.1} ms, p95 {a95:.1} ms)", eval.len());
     assert!(after > before + 0.05, "learned {after:.3} vs initial {before:.3}");
 }
