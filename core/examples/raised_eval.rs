@@ -5,7 +5,8 @@
 //!
 //! `cargo run --release -p freespace-core --example raised_eval -- [n_seeds]`
 //! (env `RAISED_RULE=lowest`, `RAISED_VETO=1`, `RAISED_CAP=0.4`, `RAISED_KNOWN_HEIGHT=1`: the
-//! floor-plane parameters; with `RAISED_KNOWN_HEIGHT` the scene's true height is given)
+//! floor-plane parameters; with `RAISED_KNOWN_HEIGHT` the scene's true height is given;
+//! `RAISED_NO_FILL=1`: the plane fill off)
 //! (`RAISED_DUMP=DIR`: photo and mask of each scene as PPM).
 use freespace_core::metrics::{confusion, summarize};
 use freespace_core::pipeline::{run, PipelineInput, PipelineParams};
@@ -43,6 +44,8 @@ fn main() {
     if let Some(c) = std::env::var("RAISED_CAP").ok().and_then(|v| v.parse().ok()) {
         p.cues.raised_score_cap = c;
     }
+    // RAISED_NO_FILL=1: without the plane fill of floors that look like walls (item 2).
+    p.cues.plane_fill = std::env::var("RAISED_NO_FILL").is_err();
     let known = std::env::var("RAISED_KNOWN_HEIGHT").is_ok();
     let dump = std::env::var("RAISED_DUMP").ok();
     // (camera height, raised surfaces): the existing families first (the README's generated

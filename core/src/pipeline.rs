@@ -137,6 +137,45 @@ pub struct CueParams {
     /// `raised_veto`. Off: 0.45 cost 0.011 on hospital `train` (monocular depth puts parts of
     /// the real floor on raised levels).
     pub raised_score_cap: f32,
+    /// Floors that look like walls (issue 22, on): where the prior and the geometry disagree
+    /// inside a floor region, the plane decides ([`plane_fill`]). Superpixels on the fitted
+    /// floor plane, not on a raised surface, reached from confident floor through such
+    /// superpixels, are free where the prior did not call them so, region by region: a region
+    /// is kept when its outline is mostly free space or the image's bottom and sides (not an
+    /// obstacle boundary) and it looks like the floor around it. Chosen on hospital `train`
+    /// (512 px, float models): 0.8269 → 0.8309; full resolution 0.8286 → 0.8323 float, 0.8258
+    /// → 0.8256 with the int7/int8 twins (docs/results.md).
+    pub plane_fill: bool,
+    /// The plane fill also without a semantic prior (where the per-photo appearance model
+    /// stands for the prior). Off: hospital `train` without a prior 0.6865 → 0.6846 with it.
+    pub plane_fill_without_prior: bool,
+    /// Height band of the plane fill, in camera heights (0.1, the RANSAC inlier band; 0.05:
+    /// 0.8296, 0.2–0.3: 0.8306–0.8309 on `train`).
+    pub plane_fill_band: f32,
+    /// The plane fill's superpixels need a normal with at least this cosine to the plane's
+    /// (0.8; 0.75–0.85 the same on `train`, 0.9: 0.8275, 0.95: 0.8274, 0.6: 0.8294).
+    pub plane_fill_min_cos: f32,
+    /// Seeds of the plane fill: superpixels whose mean score (fused score with a prior, the
+    /// clustering prior without one) is at least this.
+    pub plane_fill_seed: f32,
+    /// The plane fill takes no superpixel whose mean semantic prior is below this (0: the
+    /// plane decides whatever the prior says).
+    pub plane_fill_min_prior: f32,
+    /// Obstacle pixels of the plane fill: off the plane and scoring below this. No pixel
+    /// above the lowest obstacle pixel of its column is filled (0, off: 0.1 and 0.2 cost
+    /// 0.001 on `train`; the outline test below stands for it).
+    pub plane_fill_obstacle: f32,
+    /// A connected region of the plane fill is kept when at least this share of its outline
+    /// is free space or the image's bottom and sides (0: every region). 0.6 (0.5–0.7 within
+    /// 0.001 on `train`; without the outline test, in a first version with normal 0.9 and
+    /// obstacle 0.2, the fill cost 0.011: walls' feet, people's shoes).
+    pub plane_fill_enclosed: f32,
+    /// A region of the plane fill is kept when its mean CIELAB colour is within this distance
+    /// (ΔE, CIE76) of the free pixels on its outline: floor the prior misses looks like the
+    /// floor around it; a box the depth flattens into the floor does not (above 400, more
+    /// than any two colours differ: no test). 7: hospital `train` 0.8306 → 0.8309 at 512 px
+    /// (float models; 5–7 the same, 3: 0.8295).
+    pub plane_fill_max_colour_distance: f32,
 }
 
 impl Default for CueParams {
@@ -158,6 +197,15 @@ impl Default for CueParams {
             cluster_vote: 0.0,
             raised_veto: true,
             raised_score_cap: 1.0,
+            plane_fill: true,
+            plane_fill_without_prior: false,
+            plane_fill_band: 0.1,
+            plane_fill_min_cos: 0.8,
+            plane_fill_seed: 0.7,
+            plane_fill_min_prior: 0.0,
+            plane_fill_obstacle: 0.0,
+            plane_fill_enclosed: 0.6,
+            plane_fill_max_colour_distance: 7.0,
         }
     }
 }
@@ -392,6 +440,17 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         }
     }
     let mut raw_mask = sp.labels.select(&free);
+    // Without a prior the plane fill starts from the free superpixels the clustering prior is
+    // sure of; with one, below, from the fused score.
+    if let (Mode::Geometric, None, true, Some(fit)) = (p.mode, &semantic, p.cues.plane_fill && p.cues.plane_fill_without_prior, &ground) {
+        let seed: Vec<bool> = free.iter().zip(&prior).map(|(&f, &v)| f && v >= p.cues.plane_fill_seed).collect();
+        let labels = sp.labels.as_slice();
+        let px_score: Vec<f32> = labels.iter().map(|&l| prior.get(l as usize).copied().unwrap_or(0.0)).collect();
+        let fill = plane_fill(&sp, fit, &raised, &seed, None, &px_score, &raw_mask, &p.cues);
+        for (m, f) in raw_mask.as_mut_slice().iter_mut().zip(fill.as_slice()) {
+            *m |= *f;
+        }
+    }
     let mut fused_score = None;
     // With a semantic prior the decision is made per pixel: the segmenter's boundaries are
     // sharper than superpixels; geometry enters through its per-superpixel likelihood.
@@ -427,6 +486,13 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
             })
             .collect();
         raw_mask = hysteresis(w, h, &score, p.cues.threshold, p.cues.hysteresis_low.min(p.cues.threshold));
+        if let (true, Some(fit)) = (p.cues.plane_fill, &ground) {
+            let seed: Vec<bool> = per_superpixel_mean(&members, &score).iter().map(|&v| v >= p.cues.plane_fill_seed).collect();
+            let fill = plane_fill(&sp, fit, &raised, &seed, Some(sem_sp), &score, &raw_mask, &p.cues);
+            for (m, f) in raw_mask.as_mut_slice().iter_mut().zip(fill.as_slice()) {
+                *m |= *f;
+            }
+        }
         fused_score = Some(score);
     }
     let mask = match p.mode {
@@ -467,6 +533,152 @@ fn on_raised(sp: &Superpixels, planes: &FloorPlanes, g: &GroundParams) -> Vec<bo
                 })
         })
         .collect()
+}
+
+/// Floors that look like walls (issue 22, [`CueParams::plane_fill`]): the pixels the plane
+/// calls floor where the prior does not. A superpixel is on the plane when it has depth, its
+/// height is within `plane_fill_band` camera heights of the floor plane, its normal agrees
+/// (`plane_fill_min_cos`), it is not on a raised surface and (with a prior, `semantic`) its
+/// mean prior is at least `plane_fill_min_prior`. On-plane superpixels reached from a `seed`
+/// superpixel through on-plane neighbours are filled, except for their pixels above the lowest
+/// obstacle pixel of their column (a pixel of an off-plane superpixel whose `score` is below
+/// `plane_fill_obstacle`; 0 by default: no column rule). The pixels not already `free` form
+/// regions (4-connected); a region is kept when at least `plane_fill_enclosed` of its outline
+/// is free or the image's bottom and sides, and its mean colour is within
+/// `plane_fill_max_colour_distance` of the free pixels on that outline.
+#[allow(clippy::too_many_arguments)]
+fn plane_fill(
+    sp: &Superpixels,
+    fit: &GroundFit,
+    raised: &[bool],
+    seed: &[bool],
+    semantic: Option<&[f32]>,
+    score: &[f32],
+    free: &Mask,
+    c: &CueParams,
+) -> Mask {
+    let (w, h) = (sp.labels.width(), sp.labels.height());
+    let n = sp.len();
+    let on: Vec<bool> = ground_cues(sp, fit)
+        .into_iter()
+        .enumerate()
+        .map(|(l, (hh, cos))| {
+            hh.is_finite()
+                && hh.abs() <= c.plane_fill_band
+                && cos >= c.plane_fill_min_cos
+                && !raised.get(l).copied().unwrap_or(false)
+                && semantic.is_none_or(|s| s.get(l).is_some_and(|&v| v >= c.plane_fill_min_prior))
+        })
+        .collect();
+    if !on.iter().any(|&o| o) {
+        return Mask::new(w, h);
+    }
+    let adj = sp.adjacency();
+    let mut reached = vec![false; n];
+    let mut stack: Vec<usize> = (0..n).filter(|&l| seed.get(l).copied().unwrap_or(false)).collect();
+    for &l in &stack {
+        reached[l] = true;
+    }
+    while let Some(l) = stack.pop() {
+        for &m in &adj[l] {
+            let m = m as usize;
+            if !reached[m] && on[m] {
+                reached[m] = true;
+                stack.push(m);
+            }
+        }
+    }
+    let labels = sp.labels.as_slice();
+    // The lowest obstacle pixel of each column (rows counted from the top; 0 = none, so row y
+    // is below the boundary when y + 1 > lowest).
+    let mut lowest = vec![0usize; w];
+    if c.plane_fill_obstacle > 0.0 {
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if !on[labels[i] as usize] && score[i] < c.plane_fill_obstacle {
+                    lowest[x] = y + 1;
+                }
+            }
+        }
+    }
+    let free_px = free.as_slice();
+    let mut m = Mask::new(w, h);
+    let out = m.as_mut_slice();
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let l = labels[i] as usize;
+            out[i] = !free_px[i] && reached[l] && on[l] && y + 1 > lowest[x];
+        }
+    }
+    if c.plane_fill_enclosed <= 0.0 || !out.iter().any(|&o| o) {
+        return m;
+    }
+    let comps = crate::postprocess::connected_components(&m, crate::postprocess::Connectivity::Four);
+    let out = m.as_mut_slice();
+    // Keep the candidate regions whose outline is mostly free space or the image's bottom and
+    // sides (a hole in the floor), not those that border obstacles (a wall's foot, a person).
+    let cl = comps.labels();
+    let (mut good, mut bad) = (vec![0u32; comps.len()], vec![0u32; comps.len()]);
+    // Mean CIELAB colour of each region and of the free pixels on its outline (superpixel
+    // means): a hole in the floor looks like the floor around it, a box on it does not.
+    let lab: Vec<[f32; 3]> = sp
+        .stats
+        .iter()
+        .map(|st| rgb_to_lab([st.mean_rgb[0] as u8, st.mean_rgb[1] as u8, st.mean_rgb[2] as u8]))
+        .collect();
+    let (mut inner, mut rim) = (vec![[0f64; 4]; comps.len()], vec![[0f64; 4]; comps.len()]);
+    let add = |acc: &mut [f64; 4], c: [f32; 3]| {
+        for k in 0..3 {
+            acc[k] += c[k] as f64;
+        }
+        acc[3] += 1.0;
+    };
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if !out[i] {
+                continue;
+            }
+            let c0 = cl[i] as usize;
+            add(&mut inner[c0], lab[labels[i] as usize]);
+            for (dx, dy) in [(-1isize, 0isize), (1, 0), (0, -1), (0, 1)] {
+                let (nx, ny) = (x as isize + dx, y as isize + dy);
+                let edge = nx < 0 || nx >= w as isize || ny >= h as isize;
+                if ny < 0 {
+                    bad[c0] += 1;
+                } else if edge {
+                    good[c0] += 1;
+                } else {
+                    let j = ny as usize * w + nx as usize;
+                    if out[j] {
+                        continue;
+                    }
+                    if free_px[j] {
+                        good[c0] += 1;
+                        add(&mut rim[c0], lab[labels[j] as usize]);
+                    } else {
+                        bad[c0] += 1;
+                    }
+                }
+            }
+        }
+    }
+    let keep: Vec<bool> = (0..comps.len())
+        .map(|k| {
+            let (g, b) = (good[k], bad[k]);
+            let (a, r) = (&inner[k], &rim[k]);
+            let de = (0..3).map(|q| (a[q] / a[3].max(1.0) - r[q] / r[3].max(1.0)).powi(2)).sum::<f64>().sqrt();
+            g > 0 && g as f32 >= c.plane_fill_enclosed * (g + b) as f32 && de <= c.plane_fill_max_colour_distance as f64
+        })
+        .collect();
+    for (o, &l) in out.iter_mut().zip(cl) {
+        if *o {
+            *o = keep.get(l as usize).copied().unwrap_or(false);
+        }
+    }
+    m
 }
 
 /// Ground likelihood per superpixel: a Gaussian in height above the plane (in camera

@@ -55,6 +55,11 @@ pub enum Appearance {
     /// studded rubber in bright colours; gloss up to 1 (strong lamp highlights). Walls, doors,
     /// lamps and obstacles are drawn as for `Standard`. A building to adapt to (`core::drive`).
     Unfamiliar,
+    /// Floors that look like walls (issue 22; the parking garage's grey concrete): the floor
+    /// is drawn with the walls' own material (the same colour and the same two noise scales,
+    /// matt to slightly glossy), the walls in concrete greys or the usual wall colours, with no
+    /// skirting to mark the seam. Layout, doors, lamps and obstacles as for `Standard`.
+    LikeWalls,
 }
 
 /// What to render. Every value is accepted: out-of-range or non-finite values are clamped or
@@ -158,6 +163,29 @@ impl Scene {
     pub fn floor_plane_camera(&self) -> ([f32; 3], f32) {
         let (s, c) = self.pitch_down_deg.to_radians().sin_cos();
         ([0.0, -c, -s], self.camera_height_m)
+    }
+
+    /// Free pixels whose floor point lies `near_m..=far_m` ahead of the camera (horizontally)
+    /// and at most `half_width_m` to its side: a patch in the middle of the floor, where a
+    /// semantic prior fooled by a floor that looks like the walls ([`Appearance::LikeWalls`])
+    /// can see a hole (issue 22).
+    pub fn floor_patch(&self, near_m: f32, far_m: f32, half_width_m: f32) -> Mask {
+        let (w, h) = (self.free.width(), self.free.height());
+        let (s, c) = self.pitch_down_deg.to_radians().sin_cos();
+        let mut m = Mask::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                if !self.free.get(x, y) {
+                    continue;
+                }
+                let p = self.intrinsics.back_project(x as f32, y as f32, self.depth_exact.get(x, y));
+                let ahead = -s * p[1] + c * p[2];
+                if (near_m..=far_m).contains(&ahead) && p[0].abs() <= half_width_m {
+                    m.set(x, y, true);
+                }
+            }
+        }
+        m
     }
 
     /// Pixels whose first hit is the flat top of something standing on the floor, at least
@@ -626,6 +654,8 @@ enum FloorKind {
     Checker,
     /// [`Appearance::Unfamiliar`]: rubber with a square grid of round studs.
     Studs,
+    /// [`Appearance::LikeWalls`]: the walls' material (`Look::wall` with its noise).
+    WallLike,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -712,6 +742,8 @@ const WALL_COLOURS: [Rgb; 7] = [
     [0.80, 0.74, 0.64],
     [0.93, 0.93, 0.93],
 ];
+/// Walls (and floors) of [`Appearance::LikeWalls`]: bare and painted concrete.
+const CONCRETE_COLOURS: [Rgb; 4] = [[0.55, 0.55, 0.53], [0.62, 0.60, 0.56], [0.47, 0.48, 0.49], [0.70, 0.69, 0.66]];
 const OBSTACLE_COLOURS: [Rgb; 8] = [
     [0.85, 0.85, 0.83],
     [0.45, 0.45, 0.47],
@@ -834,6 +866,12 @@ impl Look {
                 let r = (du * du + dv * dv).sqrt() * f.size;
                 let cov = line_cov(r, f.size * 0.3, fp, f.size * 0.9);
                 mix(f.c0, f.c1, cov)
+            }
+            // The walls' formula (`wall_albedo`) on floor coordinates; no fine noise on top.
+            FloorKind::WallLike => {
+                let n1 = vnoise(u * 1.7, v * 1.7, seed);
+                let n2 = vnoise(u * 55.0, v * 55.0, seed ^ 0xbb);
+                return scale(self.wall, 1.0 + 0.05 * (n1 - 0.5) + 0.06 * (n2 - 0.5) * detail(fp, 0.02));
             }
         };
         let fine = vnoise(x * 37.0, z * 37.0, seed ^ 0xaa);
@@ -1452,6 +1490,7 @@ fn make_look(p: &SceneParams, shell: &Shell, app: &mut Rng) -> Look {
     let floor = match p.appearance {
         Appearance::Standard => floor,
         Appearance::Unfamiliar => unfamiliar_floor(&mut app.fork(0x0f10_0a11)),
+        Appearance::LikeWalls => floor,
     };
     // Realism: about one scene in three has walls the colour of the floor.
     let wall = if app.f32() < 0.35 {
@@ -1467,6 +1506,20 @@ fn make_look(p: &SceneParams, shell: &Shell, app: &mut Rng) -> Look {
         };
         (app.range_f32(0.06, 0.12), col)
     });
+    // Drawn after the standard look, from a fork: `Standard` scenes keep their bytes.
+    let (floor, wall, skirting) = match p.appearance {
+        Appearance::LikeWalls => {
+            let mut f = app.fork(0x0a11_6e57);
+            let wall = if f.f32() < 0.6 {
+                jpick(&mut f, &CONCRETE_COLOURS, 0.04)
+            } else {
+                jpick(&mut f, &WALL_COLOURS, 0.04)
+            };
+            let floor = FloorLook { kind: FloorKind::WallLike, c0: wall, c1: wall, line_col: wall, gloss: f.range_f32(0.0, 0.25), ..floor };
+            (floor, wall, None)
+        }
+        _ => (floor, wall, skirting),
+    };
     let door_col = jpick(app, &OBSTACLE_COLOURS, 0.05);
     let frame = jitter(app, scale(door_col, 0.7), 0.05);
     let mut doors = Vec::new();
@@ -2455,6 +2508,52 @@ mod tests {
             assert_ne!(floor_rgb(&a), floor_rgb(&b), "seed {seed}");
             check_geometry(&b);
         }
+    }
+
+    /// `LikeWalls` keeps the layout and draws the floor in the walls' colour: the floor's mean
+    /// chromaticity is within 0.02 of the walls' (points below 2 m that are neither floor nor
+    /// obstacle: walls and doors, no ceiling), which `Standard` floors rarely are.
+    #[test]
+    fn like_walls_floors_take_the_walls_colour() {
+        let chroma = |s: &Scene, floor: bool| {
+            let (w, h) = (s.rgb.width(), s.rgb.height());
+            let mut acc = [0f64; 3];
+            for y in 0..h {
+                for x in 0..w {
+                    if s.free.get(x, y) != floor || s.obstacles.get(x, y) {
+                        continue;
+                    }
+                    let p = s.intrinsics.back_project(x as f32, y as f32, s.depth_exact.get(x, y));
+                    if s.height_above_floor(p) > 2.0 {
+                        continue;
+                    }
+                    let c = s.rgb.get(x, y);
+                    let sum = (c[0] as f64 + c[1] as f64 + c[2] as f64).max(1.0);
+                    acc[0] += c[0] as f64 / sum;
+                    acc[1] += c[1] as f64 / sum;
+                    acc[2] += 1.0;
+                }
+            }
+            [acc[0] / acc[2].max(1.0), acc[1] / acc[2].max(1.0)]
+        };
+        let dist = |s: &Scene| {
+            let (f, wl) = (chroma(s, true), chroma(s, false));
+            (f[0] - wl[0]).abs().max((f[1] - wl[1]).abs())
+        };
+        let (mut alike, mut standard_far) = (0, 0);
+        for seed in 0..8 {
+            let p = SceneParams { sensor_noise: false, ..small(seed, SceneKind::Room) };
+            let a = render(&p);
+            let b = render(&SceneParams { appearance: Appearance::LikeWalls, ..p });
+            assert_eq!(a.depth_exact, b.depth_exact);
+            assert_eq!(a.free, b.free);
+            check_geometry(&b);
+            alike += usize::from(dist(&b) < 0.02);
+            standard_far += usize::from(dist(&a) >= 0.02);
+            println!("seed {seed}: floor-wall chromaticity {:.4} standard, {:.4} like walls", dist(&a), dist(&b));
+        }
+        assert!(alike >= 7, "{alike} of 8 LikeWalls scenes have floors the walls' colour");
+        assert!(standard_far >= 4, "only {standard_far} of 8 standard scenes differ");
     }
 
     #[test]

@@ -101,3 +101,48 @@ fn paper_rule_nearest_reading_beats_the_literal_one() {
     println!("paper farthest {far:.3}, paper nearest {near:.3}, default {geo:.3}");
     assert!(near > far + 0.1 && geo > near, "farthest {far:.3}, nearest {near:.3}, default {geo:.3}");
 }
+
+/// Floors that look like walls (issue 22, item 2): on `Appearance::LikeWalls` scenes (the floor
+/// drawn in the walls' material) a semantic prior fooled by the likeness calls a patch in the
+/// middle of the floor wall (0.1; 1.2–4 m ahead, within 0.7 m of the axis; 0.85 on the rest of
+/// the floor). The plane decides there (`cues.plane_fill`, the default): most of the patch is
+/// free again, where without the fill none of it is; without a prior the fill changes nothing.
+#[test]
+fn floors_that_look_like_walls_are_decided_by_the_plane() {
+    use freespace_core::scene::Appearance;
+    let mut off = PipelineParams::default();
+    off.cues.plane_fill = false;
+    let on = PipelineParams::default();
+    assert!(on.cues.plane_fill, "the plane fill is the default");
+    let (mut patch_px, mut free_off, mut free_on) = (0usize, 0usize, 0usize);
+    let (mut c_off, mut c_on) = (Vec::new(), Vec::new());
+    for seed in 100..106 {
+        for kind in [SceneKind::Corridor, SceneKind::Room] {
+            let s = render(&SceneParams { width: 640, height: 480, seed, kind, appearance: Appearance::LikeWalls, ..Default::default() });
+            let patch = s.floor_patch(1.2, 4.0, 0.7);
+            let sem: Vec<f32> = s
+                .free
+                .as_slice()
+                .iter()
+                .zip(patch.as_slice())
+                .map(|(&f, &h)| if h { 0.1 } else if f { 0.85 } else { 0.05 })
+                .collect();
+            for (p, conf, free) in [(&off, &mut c_off, &mut free_off), (&on, &mut c_on, &mut free_on)] {
+                let input = PipelineInput { rgb: &s.rgb, depth: Some(&s.depth), intrinsics: s.intrinsics, features: &[], semantic_prior: Some(&sem) };
+                let r = run(&input, p).expect("pipeline runs");
+                *free += patch.as_slice().iter().zip(r.mask.as_slice()).filter(|(a, b)| **a && **b).count();
+                conf.push(confusion(&r.mask, &s.free, None).expect("same size"));
+            }
+            // Without a prior the fill is off (`plane_fill_without_prior`): the same mask.
+            let bare = PipelineInput { rgb: &s.rgb, depth: Some(&s.depth), intrinsics: s.intrinsics, features: &[], semantic_prior: None };
+            assert_eq!(run(&bare, &on).expect("pipeline runs").mask, run(&bare, &off).expect("pipeline runs").mask);
+            patch_px += patch.count();
+        }
+    }
+    let (m_off, m_on) = (summarize(&c_off).mean_iou, summarize(&c_on).mean_iou);
+    let (s_off, s_on) = (free_off as f64 / patch_px.max(1) as f64, free_on as f64 / patch_px.max(1) as f64);
+    println!("fooled prior on floors like walls: fill off {m_off:.3} ({:.1} % of the patch free), on {m_on:.3} ({:.1} %), {patch_px} patch px", 100.0 * s_off, 100.0 * s_on);
+    assert!(patch_px > 100_000, "the patch is too small to test: {patch_px} px");
+    assert!(s_off < 0.05, "without the fill {:.1} % of the patch is free: the prior no longer fools the labeller", 100.0 * s_off);
+    assert!(s_on >= 0.6 && m_on >= m_off + 0.2, "the fill: {:.1} % of the patch free, mean IoU {m_off:.3} -> {m_on:.3}", 100.0 * s_on);
+}
