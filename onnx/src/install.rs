@@ -22,7 +22,11 @@
 //!    [`crate::import::derive_fast_segmenters`]), and `<prior>_walkable`, each prior's
 //!    walkable-ground classes at the prior's own size as a `segmenter` manifest over the same
 //!    file ([`crate::import::derive_walkable_segmenters`]); a trained segmenter replaces them
-//!    (`freespace_labeller::policy::find_segmenter`).
+//!    (`freespace_labeller::policy::find_segmenter`);
+//! 6. **int8 twins of the segmenters** ([`derive_segmenter_twins`]): `<segmenter>_int8` beside
+//!    the fast default segmenter and every student `freespace train --arch frozen-head` wrote
+//!    (8-bit weights; on AVX2 without VNNI they run on exact u8×u8 kernels), loaded in place of
+//!    their segmenter where int8 pays (`freespace_labeller::policy::segmenter_on_cpu`).
 //!
 //! A role already filled is never downloaded or built again. Without depth or the semantic
 //! prior the default labeller is weaker; [`InstallReport::warning`] says so with the fix.
@@ -152,7 +156,7 @@ fn describe(models_dir: &Path, folder: &str) -> String {
     }
 }
 
-/// Runs the three steps; `progress` gets each line as it happens.
+/// Runs the steps; `progress` gets each line as it happens.
 pub fn install(
     opts: &InstallOptions,
     progress: &mut dyn FnMut(&str),
@@ -263,11 +267,103 @@ pub fn install(
     }
     step("segmenter from the semantic prior", lines, progress);
 
+    // 6. int8 twins of the fast default segmenter and of trained students (the policy loads a
+    // twin in place of its segmenter where int8 pays).
+    step("int8 twins of the segmenters", derive_segmenter_twins(dir), progress);
+
     Ok(InstallReport {
         steps,
         roles: RoleModels::installed(dir),
         models_dir: dir.clone(),
     })
+}
+
+/// The manifest `source` of the students whose int8 twins were measured (hospital, AVX2 with u8×u8
+/// kernels: the `adapt` student 0.850 / 0.897 against 0.847 / 0.888 float): `freespace train
+/// --arch frozen-head`, the recipe's. Other architectures get a twin only by hand
+/// (`freespace models quantize`).
+pub const TWIN_STUDENT_SOURCE: &str = "freespace train --arch frozen-head";
+
+/// Writes the int8 twin of the segmenter folder `dir` ([`freespace_labeller::policy::segmenter_twin`]:
+/// `<dir>_int8` beside it; 8-bit weights, exact on VNNI and, through u8×u8 kernels, on AVX2
+/// without VNNI; calibrated on [`crate::import::CALIBRATION_SCENES`] procedural scenes) unless it
+/// is up to date. Returns the line to print. `freespace train`, `adapt` and the recipe can call
+/// it after writing a student.
+pub fn write_segmenter_twin(
+    dir: &Path,
+) -> Result<String, crate::quantize::QuantizeFolderError> {
+    use crate::quantize::{write_twin, QuantizeOptions, TwinOutcome};
+    let Some(twin) = freespace_labeller::policy::segmenter_twin(dir) else {
+        return Ok(format!("  {}: no folder name, no twin", dir.display()));
+    };
+    let name = twin
+        .file_name()
+        .and_then(|n| n.to_str())
+        .unwrap_or_default()
+        .to_string();
+    let what = "int8, 8-bit weights; u8×u8 kernels on AVX2 without VNNI";
+    Ok(
+        match write_twin(
+            dir,
+            &twin,
+            &name,
+            &QuantizeOptions::VNNI,
+            crate::import::CALIBRATION_SCENES,
+        )? {
+            TwinOutcome::UpToDate => format!("  {name}: {} ({what}, up to date)", twin.display()),
+            TwinOutcome::Written(st) => format!(
+                "  {name}: {} ({what}: {} Conv, {} other ops, {} activations; calibrated on {} procedural scenes)",
+                twin.display(),
+                st.convs,
+                st.other_ops,
+                st.activations,
+                st.images
+            ),
+            TwinOutcome::NothingToQuantize => {
+                format!("  {name}: not written (no convolution to quantise)")
+            }
+        },
+    )
+}
+
+/// Int8 twins ([`write_segmenter_twin`]) of the segmenters in `models_dir` whose twins were
+/// measured: the fast default segmenter ([`freespace_labeller::policy::fast_segmenter_folder`])
+/// and every student trained by [`TWIN_STUDENT_SOURCE`]. A twin that cannot be written is
+/// reported, not an error (the float segmenter still runs). Returns a line per segmenter.
+pub fn derive_segmenter_twins(models_dir: &Path) -> Vec<String> {
+    use freespace_labeller::models::{discover, Manifest, Role};
+    use freespace_labeller::policy::{
+        fast_segmenter_folder, is_derived_segmenter, is_segmenter_twin, FAST_SEGMENTER_SOURCES,
+    };
+    let fast: Vec<String> = FAST_SEGMENTER_SOURCES
+        .iter()
+        .map(|p| fast_segmenter_folder(p))
+        .collect();
+    let mut lines = Vec::new();
+    for dir in discover(models_dir) {
+        let Some(folder) = dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+            continue;
+        };
+        let Ok(m) = Manifest::load(&dir) else {
+            continue;
+        };
+        let wanted = m.role == Role::Segmenter
+            && !m.is_int8()
+            && !is_segmenter_twin(&dir)
+            && (fast.contains(&folder)
+                || (!is_derived_segmenter(&folder) && m.source.starts_with(TWIN_STUDENT_SOURCE)));
+        if !wanted {
+            continue;
+        }
+        lines.push(match write_segmenter_twin(&dir) {
+            Ok(line) => line,
+            Err(e) => format!("  {folder}: no int8 twin ({e}); the float segmenter runs"),
+        });
+    }
+    if lines.is_empty() {
+        lines.push("  no fast default or trained frozen-head segmenter: nothing to quantise".into());
+    }
+    lines
 }
 
 /// Downloads one hub model; a line saying what happened (failures included).
@@ -478,8 +574,14 @@ mod tests {
                 "Hugging Face hub",
                 "built from PyPI wheels",
                 "realtime profile's semantic prior",
-                "segmenter from the semantic prior"
+                "segmenter from the semantic prior",
+                "int8 twins of the segmenters"
             ]
+        );
+        assert!(
+            r.steps[5].1[0].contains("nothing to quantise"),
+            "{:?}",
+            r.steps[5]
         );
         assert!(
             r.steps[3].1[0].contains("no deeplabv3_ade20k installed"),
@@ -558,9 +660,21 @@ mod tests {
             seg_lines.iter().any(|l| l.contains("deeplabv3_ade20k_walkable: segmenter")),
             "{seg_lines:?}"
         );
-        assert_eq!(r.roles.segmenter.as_deref(), Some(fast.as_str()));
+        // Its int8 twin is written beside it and loaded in its place where int8 pays.
+        let fast_int8 = format!("{fast}_int8");
+        assert!(
+            r.steps[5].1.iter().any(|l| l.contains(&fast_int8) && l.contains("calibrated on 16 procedural scenes")),
+            "{:?}",
+            r.steps[5]
+        );
+        let on_cpu = if freespace_labeller::label::int8_is_fast() { &fast_int8 } else { &fast };
+        assert_eq!(r.roles.segmenter.as_deref(), Some(on_cpu.as_str()));
         assert_eq!(
             RoleModels::installed_with(models, true).segmenter.as_deref(),
+            Some(fast_int8.as_str())
+        );
+        assert_eq!(
+            RoleModels::installed_with(models, false).segmenter.as_deref(),
             Some(fast.as_str())
         );
         // The labeller's roles are untouched by the new segmenter.
@@ -601,6 +715,7 @@ mod tests {
         // A second run derives nothing again.
         let again = install(&opts, &mut |_| {}).unwrap();
         assert_eq!(again.steps[4].1[0], format!("  {fast}: present"));
+        assert!(again.steps[5].1.iter().any(|l| l.contains(&fast_int8) && l.contains("up to date")), "{:?}", again.steps[5]);
         assert!(
             again.steps[3].1.iter().any(|l| l.contains(&rt_int8) && l.contains("up to date")),
             "{:?}",
@@ -611,7 +726,9 @@ mod tests {
         let sc = freespace_labeller::runtime::SessionConfig::with_threads(2);
         let mut f = SegmenterModel::open(&models.join(&fast), &sc).unwrap();
         let mut w = SegmenterModel::open(&models.join("deeplabv3_ade20k_walkable"), &sc).unwrap();
+        let mut q = SegmenterModel::open(&models.join(&fast_int8), &sc).unwrap();
         assert_eq!(f.describe(), format!("{fast} (257x193, float)"));
+        assert_eq!(q.describe(), format!("{fast_int8} (257x193, int8)"));
         assert_eq!(w.describe(), "deeplabv3_ade20k_walkable (513x513, float)");
         use freespace_core::scene::{render, SceneKind, SceneParams};
         let mut agreements = Vec::new();
@@ -638,6 +755,17 @@ mod tests {
                 eprintln!("{kind:?} seed {seed}: fast vs 513² walkable decision agrees on {:.2} % of pixels", agree * 100.0);
                 assert!(agree >= FAST_AGREEMENT, "{kind:?} seed {seed}: {agree}");
                 agreements.push(agree);
+                // The int8 twin decides as the float segmenter it was quantised from.
+                let c = q.predict(&scene.rgb).unwrap();
+                let twin_same = a
+                    .probability
+                    .iter()
+                    .zip(&c.probability)
+                    .filter(|(p, q)| (**p > 0.5) == (**q > 0.5))
+                    .count() as f64
+                    / n as f64;
+                eprintln!("{kind:?} seed {seed}: int8 twin vs float decision agrees on {:.2} % of pixels", twin_same * 100.0);
+                assert!(twin_same >= TWIN_AGREEMENT, "{kind:?} seed {seed}: twin {twin_same}");
             }
         }
         let mean = agreements.iter().sum::<f64>() / agreements.len() as f64;
@@ -649,6 +777,10 @@ mod tests {
     /// 0.94–0.99 on the other five scenes; a segmenter deciding the other way, or at random,
     /// agrees on under half).
     const FAST_AGREEMENT: f64 = 0.75;
+
+    /// Least share of a scene's pixels on which the fast segmenter's int8 twin and the float
+    /// segmenter decide alike (a twin that saturated or lost its calibration would not).
+    const TWIN_AGREEMENT: f64 = 0.95;
 
     /// Least mean share over the six scenes (measured: 0.936).
     const FAST_MEAN_AGREEMENT: f64 = 0.90;

@@ -900,6 +900,47 @@ pub fn quantize_folder_with(
     Ok(stats)
 }
 
+/// What [`write_twin`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TwinOutcome {
+    /// The twin was already up to date ([`freespace_labeller::policy::twin_is_fresh`]).
+    UpToDate,
+    /// The twin was written.
+    Written(QuantizeStats),
+    /// The model has no convolution to quantise: no twin.
+    NothingToQuantize,
+}
+
+/// Writes the quantised twin of model folder `src_dir` into `dst_dir` (named `name`, with
+/// `opts`, calibrated on `scenes` procedural scenes) unless it is up to date, i.e. a model folder
+/// of the same role whose model file is no older than `src_dir`'s.
+pub fn write_twin(
+    src_dir: &Path,
+    dst_dir: &Path,
+    name: &str,
+    opts: &QuantizeOptions,
+    scenes: usize,
+) -> Result<TwinOutcome, QuantizeFolderError> {
+    if freespace_labeller::policy::twin_is_fresh(src_dir, dst_dir) {
+        return Ok(TwinOutcome::UpToDate);
+    }
+    let images = procedural_scenes(scenes);
+    match quantize_folder_with(
+        src_dir,
+        dst_dir,
+        name,
+        &images,
+        "procedural indoor scenes",
+        opts,
+    ) {
+        Ok(st) => Ok(TwinOutcome::Written(st)),
+        Err(QuantizeFolderError::Quantize(QuantizeError::NothingToQuantize)) => {
+            Ok(TwinOutcome::NothingToQuantize)
+        }
+        Err(e) => Err(e),
+    }
+}
+
 /// Errors of [`quantize_folder`].
 #[derive(Debug, Error)]
 pub enum QuantizeFolderError {

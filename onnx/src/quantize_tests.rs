@@ -479,3 +479,75 @@ fn float_first_and_last_keep_those_convolutions_float() {
     let (err, range) = max_err(&a, &b);
     assert!(err < 0.05 * range, "max error {err} for range {range}");
 }
+
+#[test]
+fn segmenter_twins_are_written_for_students_kept_fresh_and_loaded_where_int8_pays() {
+    if !available_or_skip("segmenter_twins_are_written_for_students_kept_fresh_and_loaded_where_int8_pays") {
+        return;
+    }
+    use freespace_labeller::policy::{find_segmenter_with, is_segmenter_twin};
+    let tmp = tempfile::tempdir().expect("tmp");
+    let models = tmp.path();
+    // A student as `freespace train --arch frozen-head` labels it, and a segmenter of another
+    // origin (a hub download): only the student gets a twin.
+    let (student, other) = (models.join("student"), models.join("hub_seg"));
+    for (dir, source) in [(&other, "hub"), (&student, "freespace train --arch frozen-head on x")] {
+        crate::fixtures::write_segmenter_folder(dir).expect("fixture");
+        let mut m = Manifest::load(dir).expect("manifest");
+        m.source = source.into();
+        m.save(dir).expect("save");
+    }
+    let age = |file: &std::path::Path, secs: u64| {
+        std::fs::File::options()
+            .write(true)
+            .open(file)
+            .expect("open")
+            .set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(secs))
+            .expect("mtime");
+    };
+    age(&other.join(MANIFEST_FILE), 600);
+    let lines = crate::install::derive_segmenter_twins(models);
+    assert_eq!(lines.len(), 1, "{lines:?}");
+    assert!(lines[0].contains("student_int8") && lines[0].contains("1 Conv"), "{lines:?}");
+    let twin = models.join("student_int8");
+    assert!(is_segmenter_twin(&twin) && !models.join("hub_seg_int8").exists());
+    let m = Manifest::load(&twin).expect("twin manifest");
+    assert_eq!(m.role, Role::Segmenter);
+    assert!(m.segmenter.is_some() && m.description.contains("8-bit"), "{}", m.description);
+    assert!(count(&OnnxModel::load(&twin.join("model.onnx")).expect("load"), "QuantizeLinear") > 0);
+    // The policy loads the twin where int8 pays, the student elsewhere; the twin is not a
+    // trained segmenter of its own although its manifest is the newest.
+    assert_eq!(find_segmenter_with(models, true), Some(twin.clone()));
+    assert_eq!(find_segmenter_with(models, false), Some(student.clone()));
+    // Same masks as the float student on generated frames.
+    let cfg = SessionConfig::with_threads(1);
+    let (mut f, mut q) = (
+        SegmenterModel::open(&student, &cfg).expect("float"),
+        SegmenterModel::open(&twin, &cfg).expect("twin"),
+    );
+    assert!(q.is_int8() && !f.is_int8());
+    for img in quantize::procedural_scenes(3) {
+        let (a, b) = (f.predict(&img).expect("float"), q.predict(&img).expect("twin"));
+        let same = a.argmax.as_slice().iter().zip(b.argmax.as_slice()).filter(|(x, y)| x == y).count();
+        assert!(same as f64 >= 0.98 * a.argmax.as_slice().len() as f64, "{same} of {}", a.argmax.as_slice().len());
+        let worst = a.probability.iter().zip(&b.probability).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+        assert!(worst < 0.1, "probability differs by {worst}");
+    }
+    // A 7-bit twin by hand (`models quantize --weight-bits 7`) is neither a student to quantise
+    // nor the default; a second run leaves the twin alone.
+    let int7 = models.join("student_int7");
+    quantize::quantize_folder_with(&student, &int7, "student_int7", &quantize::procedural_scenes(2), "procedural indoor scenes", &QuantizeOptions::AVX2)
+        .expect("7-bit");
+    assert!(is_segmenter_twin(&int7));
+    let again = crate::install::derive_segmenter_twins(models);
+    assert_eq!(again.len(), 1, "{again:?}");
+    assert!(again[0].contains("up to date"), "{again:?}");
+    assert!(!models.join("student_int7_int8").exists());
+    assert_eq!(find_segmenter_with(models, true), Some(twin.clone()));
+    assert_eq!(find_segmenter_with(models, false), Some(student.clone()));
+    age(&twin.join("model.onnx"), 600);
+    assert_eq!(find_segmenter_with(models, true), Some(student.clone()));
+    let redo = crate::install::derive_segmenter_twins(models);
+    assert!(!redo[0].contains("up to date") && redo[0].contains("calibrated"), "{redo:?}");
+    assert_eq!(find_segmenter_with(models, true), Some(twin));
+}

@@ -82,7 +82,9 @@ pub enum ModelsCommand {
     },
     /// Quantise a model folder to int8 (QDQ: per-channel int8 weights, uint8 activations
     /// calibrated on photos or on procedural scenes) into another folder; about 2× faster on
-    /// CPUs with VNNI.
+    /// CPUs with VNNI, 1.5× on AVX2 without VNNI (docs/performance.md). A segmenter's
+    /// `NAME_int8` is its twin: `serve`, `predict` and `ros2` load it in NAME's place where int8
+    /// pays, while it is newer than NAME's model.
     Quantize {
         /// Model folder name in the models directory (e.g. deeplabv3_ade20k).
         name: String,
@@ -98,6 +100,18 @@ pub enum ModelsCommand {
         /// At most this many calibration images (the first ones, sorted by file name).
         #[arg(long, default_value_t = 16)]
         max_images: usize,
+        /// Weight bits: 8 (VNNI CPUs; on x86 without VNNI the session runs them on exact
+        /// u8×u8 kernels) or 7 ("reduce range": exact on the fast u8×s8 kernels of AVX2 without
+        /// VNNI, whose 16-bit pair sums 8-bit weights saturate). The default output name is then
+        /// NAME_int7.
+        #[arg(long, default_value_t = 8, value_parser = clap::value_parser!(u8).range(7..=8))]
+        weight_bits: u8,
+        /// Keep the first N convolutions (graph order) float.
+        #[arg(long, default_value_t = 0)]
+        float_first: usize,
+        /// Keep the last N convolutions float.
+        #[arg(long, default_value_t = 0)]
+        float_last: usize,
         #[command(flatten)]
         models: ModelsDir,
     },
@@ -152,8 +166,16 @@ pub fn run(command: ModelsCommand) -> Result<()> {
             calibration,
             list,
             max_images,
+            weight_bits,
+            float_first,
+            float_last,
             models,
         } => {
+            let opts = quantize::QuantizeOptions {
+                weight_max: if weight_bits == 7 { 63 } else { 127 },
+                float_first,
+                float_last,
+            };
             quantize_model(
                 &models.dir(),
                 &name,
@@ -161,6 +183,7 @@ pub fn run(command: ModelsCommand) -> Result<()> {
                 &calibration,
                 list.as_deref(),
                 max_images,
+                &opts,
             )?;
             derive_segmenters(&models.dir())
         }
@@ -181,8 +204,9 @@ fn derive_segmenters(models_dir: &Path) -> Result<()> {
     let realtime = freespace_onnx::import::derive_realtime_priors(models_dir)?;
     let fast = freespace_onnx::import::derive_fast_segmenters(models_dir)?;
     let walkable = freespace_onnx::import::derive_walkable_segmenters(models_dir)?;
-    for line in realtime.into_iter().chain(fast).chain(walkable) {
-        if !line.ends_with(": present") {
+    let twins = freespace_onnx::install::derive_segmenter_twins(models_dir);
+    for line in realtime.into_iter().chain(fast).chain(walkable).chain(twins) {
+        if !line.ends_with(": present") && !line.ends_with("up to date)") && !line.starts_with("  no fast default") {
             println!("{line}");
         }
     }
@@ -334,6 +358,7 @@ fn quantize_model(
     calibration: &[PathBuf],
     list: Option<&Path>,
     max_images: usize,
+    opts: &quantize::QuantizeOptions,
 ) -> Result<()> {
     let src = models_dir.join(name);
     if !src.is_dir() {
@@ -342,11 +367,12 @@ fn quantize_model(
             src.display()
         );
     }
+    let suffix = if opts.weight_max <= 63 { "_int7" } else { "_int8" };
     let out = out
         .map(str::to_string)
         .unwrap_or_else(|| match name.strip_suffix("_fp32") {
-            Some(base) => format!("{base}_int8"),
-            None => format!("{name}_int8"),
+            Some(base) => format!("{base}{suffix}"),
+            None => format!("{name}{suffix}"),
         });
     let stems = list.map(read_stem_list).transpose()?;
     let cal = quantize::Calibration {
@@ -356,10 +382,12 @@ fn quantize_model(
     };
     let (images, what) = cal.load()?;
     let t = std::time::Instant::now();
-    let stats = quantize::quantize_folder(&src, &models_dir.join(&out), &out, &images, &what)?;
+    let stats =
+        quantize::quantize_folder_with(&src, &models_dir.join(&out), &out, &images, &what, opts)?;
     println!(
-        "{out}: {} Conv with int8 weights, {} other int8 ops, {} quantised activations ({} Relu/Clip folded); calibrated on {} {what} in {:.1} s",
+        "{out}: {} Conv with int8 weights ({} bits), {} other int8 ops, {} quantised activations ({} Relu/Clip folded); calibrated on {} {what} in {:.1} s",
         stats.convs,
+        if opts.weight_max <= 63 { 7 } else { 8 },
         stats.other_ops,
         stats.activations,
         stats.folded_activations,
