@@ -97,8 +97,10 @@ fn run(warm: bool) {
     }
     // Per round: its candidate on the exact masks.
     let initial_iou = mean_iou(&initial, &eval);
-    let mut round_dirs: Vec<PathBuf> = std::fs::read_dir(&work).unwrap().flat_map(|d| std::fs::read_dir(d.unwrap().path()).unwrap()).map(|e| e.unwrap().path()).collect();
-    round_dirs.sort_by_key(|p| p.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("round-")).and_then(|n| n.parse::<usize>().ok()));
+    let round_of = |p: &Path| p.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("round-")).and_then(|n| n.parse::<usize>().ok());
+    let mut round_dirs: Vec<PathBuf> = std::fs::read_dir(&work).unwrap().map(|e| e.unwrap().path()).filter(|p| round_of(p).is_some()).collect();
+    round_dirs.sort_by_key(|p| round_of(p));
+    assert_eq!(round_dirs.len() as u64, rounds, "{}", work.display());
     eprintln!("{} mode: exact masks of {} drive frames, initial segmenter {initial_iou:.3}", if warm { "warm" } else { "cold" }, eval.len());
     for (d, line) in round_dirs.iter().zip(lines.lock().unwrap().iter().filter(|l| l.starts_with("learn: round"))) {
         let m = d.join("model");
