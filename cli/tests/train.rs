@@ -150,6 +150,37 @@ fn a_features_model_that_cannot_serve_the_size_is_refused_before_any_photo_is_re
 }
 
 #[test]
+fn self_train_refuses_features_the_head_cannot_use_before_labelling() {
+    let t = tempfile::tempdir().expect("tmp");
+    let models = t.path().join("models");
+    features_folder(
+        &models.join("fixed513"),
+        SizePolicy::Fixed {
+            width: 513,
+            height: 513,
+        },
+    );
+    scenes(&t.path().join("data"), 2);
+    let out = t.path().join("out");
+    for (features, expect) in [("fixed513", "cannot serve --size"), ("absent", "absent")] {
+        let o = freespace(&[
+            "self-train",
+            &s(&t.path().join("data/images")),
+            "--out",
+            &s(&out),
+            "--features",
+            features,
+            "--models",
+            &s(&models),
+        ]);
+        let e = text(&o);
+        assert!(!o.status.success(), "{e}");
+        assert!(e.contains(expect) && !e.contains("self-train 1/3"), "{features}: {e}");
+        assert!(!out.join("self-train").exists(), "{features}: the first pass started: {e}");
+    }
+}
+
+#[test]
 fn frozen_head_trains_on_soft_targets_with_letterbox_and_serves() {
     if !freespace_labeller::runtime::available_or_skip(
         "frozen_head_trains_on_soft_targets_with_letterbox_and_serves",

@@ -93,6 +93,27 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
     }
     let work = a.out.join("self-train");
     let pass1 = work.join("pass1");
+
+    // The training settings, checked before any photo is labelled (a features model the head
+    // cannot use is an error now, not after the first pass).
+    let (fit_list, hold_list) = (work.join("fit.txt"), work.join("holdout.txt"));
+    let model = work.join("model").join("model.onnx");
+    let train_args = TrainArgs {
+        list: Some(fit_list.clone()),
+        val_images: Some(a.images.clone()),
+        val_masks: Some(pass1.clone()),
+        val_list: Some(hold_list.clone()),
+        arch: Arch::FrozenHead,
+        features: a.features.clone(),
+        epochs: a.epochs,
+        seed: a.seed,
+        predict: Some(a.images.clone()),
+        predict_out: Some(a.out.clone()),
+        threads: a.threads,
+        models: a.models.clone(),
+        ..TrainArgs::new(a.images.clone(), pass1.clone(), model.clone())
+    };
+    train_args.recipe().check(&a.models.dir())?;
     std::fs::create_dir_all(&work).with_context(|| format!("creating {}", work.display()))?;
 
     // 1. Automatic masks (resumable: existing masks are kept), the default mode.
@@ -129,7 +150,6 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
     let order = shuffled(stems, a.seed);
     let n_hold = ((order.len() as f64 * a.holdout).round() as usize).clamp(1, order.len() - 1);
     let (hold, fit) = order.split_at(n_hold);
-    let (fit_list, hold_list) = (work.join("fit.txt"), work.join("holdout.txt"));
     std::fs::write(&fit_list, fit.join("\n") + "\n")?;
     std::fs::write(&hold_list, hold.join("\n") + "\n")?;
     eprintln!(
@@ -139,22 +159,6 @@ pub fn run(a: SelfTrainArgs) -> Result<()> {
     );
 
     // 3. Train, export, and segment every photo with the exported model.
-    let model = work.join("model").join("model.onnx");
-    let train_args = TrainArgs {
-        list: Some(fit_list),
-        val_images: Some(a.images.clone()),
-        val_masks: Some(pass1.clone()),
-        val_list: Some(hold_list),
-        arch: Arch::FrozenHead,
-        features: a.features.clone(),
-        epochs: a.epochs,
-        seed: a.seed,
-        predict: Some(a.images.clone()),
-        predict_out: Some(a.out.clone()),
-        threads: a.threads,
-        models: a.models.clone(),
-        ..TrainArgs::new(a.images.clone(), pass1.clone(), model.clone())
-    };
     train::run(train_args)?;
     eprintln!(
         "self-train 3/3: masks in {}; model folder {} (servable with `freespace serve --segmenter`)",
