@@ -1,14 +1,17 @@
-//! Fleet scale for `freespace`'s batch commands (`label`, `predict`, `eval`, `positives`): which
+//! Fleet scale for `freespace`'s batch commands (`label`, `predict`, `eval`, `positives`, `annotate`): which
 //! part of the work a process does ([`shard`]), where inputs and outputs live ([`store`]: local
 //! folders and object-store URLs, create-only atomic outputs) and the per-shard run logs that
-//! `freespace merge` combines ([`runlog`]). The engines (Slurm arrays, Kubernetes Indexed Jobs)
+//! `freespace merge` combines ([`runlog`]), whole-file units such as robot logs ([`units`]) and
+//! temporaries removed on every way out ([`scratch`]). The engines (Slurm arrays, Kubernetes Indexed Jobs)
 //! schedule; nothing here queues or schedules.
 #![forbid(unsafe_code)]
 #![deny(missing_docs)]
 
 pub mod runlog;
+pub mod scratch;
 pub mod shard;
 pub mod store;
+pub mod units;
 
 pub use shard::{ShardError, ShardSpec};
 pub use store::{Location, StoreConfig, StoreError, Stores, Written};

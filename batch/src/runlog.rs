@@ -15,7 +15,7 @@ use thiserror::Error;
 use crate::shard::ShardSpec;
 
 /// Statuses that mean the item's outputs exist (done now, or done by an earlier try).
-pub const DONE: &[&str] = &["labelled", "predicted", "scored", "picked", "skipped"];
+pub const DONE: &[&str] = &["labelled", "predicted", "scored", "picked", "annotated", "done", "skipped"];
 
 /// Logs that cannot be merged; each names the file and the fix.
 #[derive(Debug, Error, PartialEq)]

@@ -406,6 +406,19 @@ impl Location {
         Ok(Location::Remote(Remote { url: trimmed, store, prefix, writable, vars, endpoint, stores: stores.clone() }))
     }
 
+    /// The location `name` below this one (a sub-folder or a longer prefix).
+    pub fn child(&self, name: &str) -> Location {
+        match self {
+            Location::Local(p) => Location::Local(p.join(name)),
+            Location::Remote(r) => {
+                let mut c = r.clone();
+                c.prefix = r.key(name);
+                c.url = format!("{}/{}", r.url, name.trim_matches('/'));
+                Location::Remote(c)
+            }
+        }
+    }
+
     /// The location as the user wrote it (a URL or a path).
     pub fn display(&self) -> String {
         match self {
@@ -633,7 +646,8 @@ fn put_local(dest: &Path, bytes: &[u8], overwrite: bool) -> Result<Written, Stor
     let dir = dest.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(err)?;
     let name = dest.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.part", std::process::id()));
+    // The owner in the name lets a later run remove it if this process is killed (scratch::sweep).
+    let tmp = dir.join(format!(".{name}.{}.part", crate::scratch::owner()));
     std::fs::write(&tmp, bytes).map_err(err)?;
     let r = if overwrite {
         std::fs::rename(&tmp, dest).map(|_| Written::Created)

@@ -79,6 +79,8 @@ fn exit_quietly_on_broken_pipe() {
             .or_else(|| info.payload().downcast_ref::<&str>().copied())
             .unwrap_or("");
         if msg.starts_with("failed printing to stdout") && msg.contains("Broken pipe") {
+            // process::exit skips destructors: remove the batch commands' scratch folders first.
+            freespace_batch::scratch::cleanup_all();
             std::process::exit(141);
         }
         default(info)
@@ -92,16 +94,9 @@ fn main() -> Result<()> {
         Command::Label(a) => fleet::finish(label::label(a)),
         Command::Merge(a) => fleet::finish(merge::run(a)),
         Command::Eval(a) => fleet::finish(eval::eval(a).map(|()| true)),
-        Command::Positives(a) => positives::run(a),
-        // Errors are one line (the file, what is there, the fix); exit 2 as `positives`.
-        Command::Annotate(a) => match annotate::run(a) {
-            Ok(true) => Ok(()),
-            Ok(false) => std::process::exit(1),
-            Err(e) => {
-                eprintln!("error: {e:#}");
-                std::process::exit(2);
-            }
-        },
+        Command::Positives(a) => fleet::finish(positives::run(a)),
+        // Errors are one line (the file, what is there, the fix); exit codes as `label`'s.
+        Command::Annotate(a) => fleet::finish(annotate::run(a)),
         Command::Predict(a) => {
             if !predict::run(a)? {
                 std::process::exit(1);

@@ -368,3 +368,207 @@ fn sharded_predict_writes_the_masks_of_one_run_and_merges() {
     let o = freespace(&["predict", photos_s.to_str().unwrap(), "--segmenter", seg.to_str().unwrap(), "--out", parts.to_str().unwrap(), "--shard", "3/3"], &none);
     assert!(o.status.code() == Some(2) && error_line(&o).contains("3/3"), "{}", text(&o));
 }
+
+/// Three short simulated drives (MCAP, 80×60, 90 frames each) in `dir`.
+fn drives(dir: &Path) -> Vec<String> {
+    std::fs::create_dir_all(dir).unwrap();
+    (1..=3)
+        .map(|seed| {
+            let name = format!("drive{seed}.mcap");
+            let o = freespace(&["sim-drive", "--out", dir.join(&name).to_str().unwrap(), "--seed", &seed.to_string(), "--minutes", "0.3", "--width", "80", "--height", "60", "-q"], &[]);
+            assert!(o.status.success(), "sim-drive: {}", text(&o));
+            name
+        })
+        .collect()
+}
+
+/// Every file under `dir` (relative name → bytes), run logs and temporaries aside.
+fn tree(dir: &Path) -> BTreeMap<String, Vec<u8>> {
+    let mut m = BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            let rel = p.strip_prefix(dir).unwrap().to_string_lossy().into_owned();
+            if p.is_dir() {
+                stack.push(p);
+            } else if !rel.contains("-log") {
+                m.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    m
+}
+
+#[test]
+fn positives_and_annotate_read_robot_logs_from_s3_in_shards_and_merge() {
+    let name = "positives_and_annotate_read_robot_logs_from_s3_in_shards_and_merge";
+    let t = tempfile::tempdir().unwrap();
+    let models = no_models(t.path());
+    let logs_dir = t.path().join("logs");
+    let names = drives(&logs_dir);
+    let logs_s = logs_dir.to_str().unwrap();
+    let none: Vec<(&str, String)> = Vec::new();
+    let topic = ["--image-topic", "/camera/color/image_raw"];
+
+    // Local references: one run over the folder.
+    let p_one = t.path().join("p-one");
+    let o = freespace(&["positives", logs_s, "--auto", "--out", p_one.to_str().unwrap(), "-q"], &none);
+    assert!(o.status.success(), "positives: {}", text(&o));
+    let a_one = t.path().join("a-one");
+    let mut args = vec!["annotate", logs_s, "--out", a_one.to_str().unwrap(), "--models", &models, "-q"];
+    args.extend(topic);
+    let o = freespace(&args, &none);
+    assert!(o.status.success(), "annotate: {}", text(&o));
+    let (p_ref, a_ref) = (tree(&p_one), tree(&a_one));
+    let images = p_ref.keys().filter(|k| k.starts_with("positives/")).count();
+    assert!(images > 10, "{p_ref:?}");
+    assert_eq!(a_ref.keys().filter(|k| k.ends_with(".mcap")).count(), names.len());
+
+    // Local shards: the same positive images, per-log manifests and annotated logs.
+    let p_parts = t.path().join("p-parts");
+    for s in ["0/2", "1/2"] {
+        let o = freespace(&["positives", logs_s, "--auto", "--out", p_parts.to_str().unwrap(), "--shard", s, "-q"], &none);
+        assert!(o.status.success(), "positives {s}: {}", text(&o));
+    }
+    let parts = tree(&p_parts);
+    // (The per-log .json files hold the scan's wall time; their .csv twins are the rows.)
+    for (k, v) in p_ref.iter().filter(|(k, _)| k.starts_with("positives/") || k.ends_with(".csv") && k.starts_with("logs/")) {
+        assert!(parts.get(k) == Some(v), "{k} differs between one run and two shards");
+    }
+    assert_eq!(parts.keys().filter(|k| k.starts_with("logs/")).count(), 2 * names.len());
+    let m = merged(&[p_parts.to_str().unwrap()], &none);
+    assert_eq!((m["complete"].clone(), m["counts"].clone()), (Value::Bool(true), serde_json::json!({ "picked": 3 })), "{m}");
+
+    let Some(s3) = S3::start(name) else { return };
+    let env = s3.env();
+    let st = stores(&s3);
+    let input = st.location(&s3.url("logs")).unwrap();
+    for n in &names {
+        input.put(n, std::fs::read(logs_dir.join(n)).unwrap(), false).unwrap();
+    }
+    let scratch = t.path().join("scratch");
+    let scratch_s = scratch.to_str().unwrap();
+    // positives s3:// → s3://, two concurrent shards.
+    let p_url = s3.url("positives-out");
+    let runs: Vec<_> = ["0/2", "1/2"]
+        .iter()
+        .map(|s| command(&["positives", &s3.url("logs"), "--auto", "--out", &p_url, "--shard", s, "--scratch", scratch_s, "-q"], &env).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap())
+        .collect();
+    for r in runs {
+        let o = r.wait_with_output().unwrap();
+        assert!(o.status.success(), "s3 positives: {}", text(&o));
+    }
+    let p_out = st.location(&p_url).unwrap();
+    let pos = p_out.child("positives");
+    let got: BTreeMap<String, Vec<u8>> = pos.list(&["png"]).unwrap().into_iter().map(|e| (format!("positives/{}", e.name), pos.read(&e.name).unwrap())).collect();
+    let want: BTreeMap<String, Vec<u8>> = p_ref.iter().filter(|(k, _)| k.starts_with("positives/")).map(|(k, v)| (k.clone(), v.clone())).collect();
+    assert!(got == want, "positives through s3:// differ from the local run's: {:?} vs {:?}", got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>());
+    let m = merged(&[&p_url], &env);
+    assert_eq!((m["complete"].clone(), m["counts"].clone(), m["duplicates"].clone()), (Value::Bool(true), serde_json::json!({ "picked": 3 }), serde_json::json!([])), "{m}");
+    // The manifest rows name the logs by URL.
+    let csv: String = ["manifest.0-of-2.csv", "manifest.1-of-2.csv"].iter().map(|n| String::from_utf8(p_out.read(n).unwrap()).unwrap()).collect();
+    let rows: Vec<&str> = csv.lines().filter(|l| !l.starts_with("log,")).collect();
+    assert!(rows.len() == 270 && rows.iter().all(|l| l.starts_with(&s3.url("logs"))), "{}", &csv[..csv.len().min(600)]);
+    // A rerun does nothing new.
+    let o = freespace(&["positives", &s3.url("logs"), "--auto", "--out", &p_url, "--shard", "0/2", "--scratch", scratch_s, "-q"], &env);
+    assert!(o.status.success() && text(&o).contains("0 logs scanned"), "{}", text(&o));
+
+    // annotate s3:// → s3://: the local run's bytes, one MCAP per log.
+    let (a_url, logs_url) = (s3.url("annotated"), s3.url("logs"));
+    for s in ["0/2", "1/2"] {
+        let mut args = vec!["annotate", &logs_url, "--out", &a_url, "--models", &models, "--shard", s, "--scratch", scratch_s, "-q"];
+        args.extend(topic);
+        let o = freespace(&args, &env);
+        assert!(o.status.success(), "s3 annotate {s}: {}", text(&o));
+    }
+    let a_out = st.location(&a_url).unwrap();
+    let got: BTreeMap<String, Vec<u8>> = a_out.list(&["mcap"]).unwrap().into_iter().map(|e| (e.name.clone(), a_out.read(&e.name).unwrap())).collect();
+    assert!(got == a_ref, "annotated logs through s3:// differ from the local run's");
+    let m = merged(&[&a_url], &env);
+    assert_eq!((m["complete"].clone(), m["counts"].clone()), (Value::Bool(true), serde_json::json!({ "annotated": 3 })), "{m}");
+    // One output file for a sharded run is refused before any work.
+    let mut args = vec!["annotate", &logs_url, "--out", "/tmp/x.mcap", "--models", &models, "--shard", "1/2"];
+    args.extend(topic);
+    let o = freespace(&args, &env);
+    assert!(o.status.code() == Some(2) && error_line(&o).contains("output folder or prefix"), "{}", text(&o));
+    assert_eq!(std::fs::read_dir(&scratch).unwrap().count(), 0, "a scratch folder was left in {}", scratch.display());
+    eprintln!("{name}: {images} positives and {} annotated logs through s3:// equal the local runs", got.len());
+}
+
+/// A run with `--scratch DIR` leaves DIR empty however it ends: done, failed before any work,
+/// stdout closed (exit 141 skips destructors), SIGTERM mid-run (143); a SIGKILLed run's scratch
+/// and staging folders are removed by the next run on this host.
+#[test]
+fn no_scratch_or_staging_folder_is_left_on_any_exit_path() {
+    let t = tempfile::tempdir().unwrap();
+    let models = no_models(t.path());
+    let photos_dir = t.path().join("photos");
+    photos(&photos_dir, 24);
+    let scratch = t.path().join("scratch");
+    let (scratch_s, photos_s) = (scratch.to_str().unwrap().to_string(), photos_dir.to_str().unwrap().to_string());
+    let none: Vec<(&str, String)> = Vec::new();
+    let left = |what: &str| {
+        let v: Vec<String> = std::fs::read_dir(&scratch).map(|r| r.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect()).unwrap_or_default();
+        assert!(v.is_empty(), "{what}: left in the scratch folder: {v:?}");
+    };
+    let out = t.path().join("out");
+    let out_s = out.to_str().unwrap().to_string();
+    let staged = |what: &str| {
+        let v: Vec<String> = std::fs::read_dir(&out).map(|r| r.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect()).unwrap_or_default();
+        assert!(v.is_empty(), "{what}: left in the output folder: {v:?}");
+    };
+    // Done.
+    let o = freespace(&["label", &photos_s, "--out", &out_s, "--models", &models, "--scratch", &scratch_s, "--chunk", "4"], &none);
+    assert!(o.status.success(), "{}", text(&o));
+    left("a finished label");
+    staged("a finished label");
+    // A usage error before any work.
+    let o = freespace(&["label", &photos_s, "--out", "https://example.invalid/x", "--models", &models, "--scratch", &scratch_s], &none);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    left("a usage error");
+    // stdout closed: `eval … | head -0` (the panic hook exits 141 without unwinding).
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let o = command(&["eval", "--pred", &out_s, "--gt", &out_s, "--scratch", &scratch_s], &none).stdout(Stdio::from(writer)).stderr(Stdio::piped()).output().unwrap();
+    assert_eq!(o.status.code(), Some(141), "{}", text(&o));
+    left("eval with a closed stdout");
+    // SIGTERM after the first published mask (Slurm's scancel, Kubernetes).
+    let out2 = t.path().join("out2");
+    let mut child = command(&["label", &photos_s, "--out", out2.to_str().unwrap(), "--models", &models, "--scratch", &scratch_s, "--chunk", "1"], &none)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while std::fs::read_dir(&out2).map(|r| r.flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".png")).count()).unwrap_or(0) == 0 {
+        assert!(t0.elapsed() < Duration::from_secs(300), "no mask in 300 s");
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let _ = Command::new("kill").args(["-TERM", &child.id().to_string()]).status();
+    let o = child.wait_with_output().unwrap();
+    match o.status.code() {
+        Some(0) => eprintln!("NOTE no_scratch_or_staging_folder_is_left_on_any_exit_path: label finished before SIGTERM"),
+        c => assert_eq!(c, Some(143), "{}", text(&o)),
+    }
+    left("label after SIGTERM");
+    let v: Vec<String> = std::fs::read_dir(&out2).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.starts_with('.')).collect();
+    assert!(v.is_empty(), "label after SIGTERM left {v:?}");
+    // What a SIGKILLed run of this host leaves (its pid gone) is removed by the next run.
+    let host = freespace_batch::scratch::host();
+    let dead_scratch = scratch.join(format!("freespace-label-0-of-1-4999999@{host}"));
+    let dead_stage = out.join(format!(".freespace-tmp-0-of-1-4999999@{host}"));
+    let dead_part = out.join(format!(".frame_000.png.4999999@{host}.part"));
+    std::fs::create_dir_all(dead_scratch.join("in-0/0")).unwrap();
+    std::fs::create_dir_all(&dead_stage).unwrap();
+    std::fs::write(dead_stage.join("frame_000.png"), b"half").unwrap();
+    std::fs::write(&dead_part, b"half").unwrap();
+    let o = freespace(&["label", &photos_s, "--out", &out_s, "--models", &models, "--scratch", &scratch_s], &none);
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(text(&o).contains("removed") && text(&o).contains("killed runs"), "{}", text(&o));
+    left("the run after a SIGKILL");
+    staged("the run after a SIGKILL");
+}

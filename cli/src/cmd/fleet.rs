@@ -5,7 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
+
 use anyhow::Result;
+use freespace_batch::scratch::{self, Scratch};
 use freespace_batch::{exit, shard, Location, ShardSpec, StoreError, Stores};
 use serde_json::Value;
 
@@ -35,8 +37,9 @@ pub struct Fleet {
     pub shard: ShardSpec,
     /// Object stores and their runtime.
     pub stores: Stores,
-    /// Scratch root (removed at the end).
-    pub scratch: tempfile::TempDir,
+    /// Scratch folder: removed at the end, on an error, on SIGTERM/SIGINT/SIGHUP, and (left by a
+    /// SIGKILL) by the next run on this host (freespace_batch::scratch).
+    pub scratch: Scratch,
     /// Items per chunk.
     pub chunk: usize,
 }
@@ -49,10 +52,12 @@ impl Fleet {
         let stores = Stores::from_env().map_err(Usage::from)?;
         let root = a.scratch.clone().unwrap_or_else(std::env::temp_dir);
         std::fs::create_dir_all(&root).map_err(|e| Usage(format!("cannot create the scratch folder {}: {e}; pass --scratch DIR", root.display())))?;
-        let scratch = tempfile::Builder::new()
-            .prefix(&format!("freespace-{command}-{}-", shard.suffix()))
-            .tempdir_in(&root)
+        let scratch = Scratch::new(&root, command, shard)
             .map_err(|e| Usage(format!("cannot write to the scratch folder {}: {e}; pass --scratch DIR", root.display())))?;
+        for n in scratch.swept.notes() {
+            eprintln!("note: scratch {}: {n}", root.display());
+        }
+        scratch::exit_on_signals(&stores);
         Ok(Fleet { shard, stores, scratch, chunk: a.chunk.max(1) })
     }
 
@@ -61,14 +66,9 @@ impl Fleet {
         Ok(self.stores.location(s).map_err(Usage::from)?)
     }
 
-    /// A fresh scratch sub-folder.
+    /// A fresh scratch sub-folder (`a/b` creates both levels).
     pub fn dir(&self, name: &str) -> Result<PathBuf> {
-        let d = self.scratch.path().join(name);
-        if d.exists() {
-            std::fs::remove_dir_all(&d)?;
-        }
-        std::fs::create_dir_all(&d)?;
-        Ok(d)
+        Ok(self.scratch.dir(name)?)
     }
 
     /// The previous run log of this shard at `out/<name>`, if one is there (a resumed shard
@@ -117,6 +117,8 @@ impl std::error::Error for Transient {}
 /// Ends the process with the batch exit codes: `Ok(true)` 0, `Ok(false)` 1 (items failed),
 /// a [`Transient`] or transient [`StoreError`] 3, anything else 2; errors are one line.
 pub fn finish(r: Result<bool>) -> ! {
+    // Destructors ran when the command returned; this catches anything still registered.
+    scratch::cleanup_all();
     match r {
         Ok(true) => std::process::exit(0),
         Ok(false) => std::process::exit(exit::ITEMS_FAILED),

@@ -237,22 +237,6 @@ struct Item {
     source: String,
 }
 
-/// Where a chunk's outputs are written before they are published: beside a local output (same
-/// file system, so publishing is a hard link) or in the scratch folder for an object store.
-fn stage_dir(loc: &Location, fleet: &Fleet, tag: &str) -> Result<PathBuf> {
-    match loc.local() {
-        Some(p) => {
-            let d = p.join(format!(".freespace-tmp-{}-{}", fleet.shard.suffix(), std::process::id()));
-            if d.exists() {
-                std::fs::remove_dir_all(&d)?;
-            }
-            std::fs::create_dir_all(&d).with_context(|| format!("cannot create {}", d.display()))?;
-            Ok(d)
-        }
-        None => fleet.dir(tag),
-    }
-}
-
 /// The photos of every input, sorted by their URL or path: a local file as itself, a folder's
 /// or prefix's PNG and JPEG files (direct children).
 fn list_inputs(inputs: &[Location]) -> Result<Vec<Item>> {
@@ -282,16 +266,24 @@ fn list_inputs(inputs: &[Location]) -> Result<Vec<Item>> {
 /// Per photo: its local path, or the error and whether it is transient (network, storage).
 type Fetched = Vec<Result<PathBuf, (String, bool)>>;
 
-fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf) -> tokio::task::JoinHandle<Fetched> {
+fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: &str) -> Result<tokio::task::JoinHandle<Fetched>> {
+    // The folders are made here, not in the download task: a task finishing after the run
+    // ended (its scratch folder removed) cannot bring them back.
+    let mut dirs = BTreeMap::new();
+    for it in chunk {
+        if inputs[it.input].is_remote() && !dirs.contains_key(&it.input) {
+            dirs.insert(it.input, fleet.dir(&format!("{dir}/{}", it.input))?);
+        }
+    }
     let plan: Vec<(Option<PathBuf>, Option<(freespace_batch::store::Remote, String, PathBuf)>)> = chunk
         .iter()
         .map(|it| match &inputs[it.input] {
             Location::Local(p) if p.is_dir() => (Some(p.join(&it.name)), None),
             Location::Local(p) => (Some(p.clone()), None),
-            Location::Remote(r) => (None, Some((r.clone(), it.name.clone(), dir.join(it.input.to_string())))),
+            Location::Remote(r) => (None, Some((r.clone(), it.name.clone(), dirs.get(&it.input).cloned().unwrap_or_default()))),
         })
         .collect();
-    fleet.stores.spawn(async move {
+    Ok(fleet.stores.spawn(async move {
         let mut out = Vec::with_capacity(plan.len());
         let mut remote = Vec::new();
         for (i, (local, rem)) in plan.into_iter().enumerate() {
@@ -305,9 +297,6 @@ fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf)
             }
         }
         let fetches = remote.into_iter().map(|(i, r, name, d)| async move {
-            if let Err(e) = tokio::fs::create_dir_all(&d).await {
-                return (i, Err((format!("{}: {e}", d.display()), true)));
-            }
             (i, r.download_many(vec![name], d).await.pop().unwrap_or_else(|| Err(freespace_batch::StoreError::Config("nothing fetched".into()))).map_err(|e| (e.to_string(), e.is_transient())))
         });
         use futures::StreamExt as _;
@@ -316,7 +305,7 @@ fn fetch_chunk(fleet: &Fleet, inputs: &[Location], chunk: &[Item], dir: PathBuf)
             out[i] = r;
         }
         out
-    })
+    }))
 }
 
 /// One labelled photo's outputs to publish: (location, is the mask, staged file), in order.
@@ -454,9 +443,19 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
         ProgressStyle::with_template("{bar:40} {pos}/{len} images  {elapsed} elapsed, ETA {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let stage_out = stage_dir(&out, fleet, "out")?;
-    let stage_ovl = overlays.as_ref().map(|o| stage_dir(o, fleet, "overlays")).transpose()?;
-    let stage_prob = probs.as_ref().map(|o| stage_dir(o, fleet, "probabilities")).transpose()?;
+    // Staging folders beside local outputs (hard-link publishing) or in the scratch folder,
+    // removed on every way out; stale ones of this host's killed runs are removed first.
+    let stage = |l: &Location, tag: &str| -> Result<(freespace_batch::scratch::TempGuard, PathBuf)> {
+        let (g, notes) = freespace_batch::units::stage_dir(l, &fleet.scratch, fleet.shard, tag).map_err(Usage::from)?;
+        for n in notes {
+            eprintln!("note: {}: {n}", l.display());
+        }
+        let p = g.path().to_path_buf();
+        Ok((g, p))
+    };
+    let (_g_out, stage_out) = stage(&out, "out")?;
+    let (g_ovl, stage_ovl) = overlays.as_ref().map(|o| stage(o, "overlays")).transpose()?.unzip();
+    let (g_prob, stage_prob) = probs.as_ref().map(|o| stage(o, "probabilities")).transpose()?.unzip();
     let depth_local = match &depth {
         Some(Location::Local(p)) => Some(p.clone()),
         Some(Location::Remote(_)) => Some(fleet.dir("depth")?),
@@ -469,7 +468,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     // downloads, not a whole chunk's; later chunks download while the previous one is labelled.
     let first = fleet.chunk.min(4).min(todo.len());
     let chunks: Vec<&[Item]> = std::iter::once(&todo[..first]).filter(|c| !c.is_empty()).chain(todo[first..].chunks(fleet.chunk)).collect();
-    let mut next = chunks.first().map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join("in-0")));
+    let mut next = chunks.first().map(|c| fetch_chunk(fleet, &inputs, c, "in-0")).transpose()?;
     // The models load while the first chunk downloads.
     let mut workers: Option<Workers> = None;
     if !todo.is_empty() {
@@ -495,7 +494,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
     for (ci, chunk) in chunks.iter().enumerate() {
         let Some(handle) = next.take() else { break };
         let fetched = fleet.stores.block_on(handle).map_err(|e| Transient(format!("downloading the photos: {e}; rerun the shard to resume")))?;
-        next = chunks.get(ci + 1).map(|c| fetch_chunk(fleet, &inputs, c, fleet.scratch.path().join(format!("in-{}", ci + 1))));
+        next = chunks.get(ci + 1).map(|c| fetch_chunk(fleet, &inputs, c, &format!("in-{}", ci + 1))).transpose()?;
         // Sensor depth of the chunk (object store: fetched now; a missing one is that photo's error).
         if let (Some(Location::Remote(_)), Some(d)) = (&depth, &depth_local) {
             for it in chunk.iter() {
@@ -576,11 +575,7 @@ fn run_job(job: &LabelJob, req: &LabelRequest, fleet: &Fleet) -> Result<bool> {
         finish_publish(prev, &mut entries, &mut transient)?;
     }
     bar.finish_and_clear();
-    for d in [Some(&stage_out), stage_ovl.as_ref(), stage_prob.as_ref()].into_iter().flatten() {
-        if !d.starts_with(fleet.scratch.path()) {
-            let _ = std::fs::remove_dir_all(d);
-        }
-    }
+    drop((_g_out, g_ovl, g_prob));
     write_log(&entries, &header, true)?;
     let path = out.join_display(&log_name);
     let all: Vec<&Value> = entries.values().collect();
