@@ -407,7 +407,7 @@ impl Recipe {
     /// not a DeepLab, settings of another arch.
     pub fn check(&self, models_dir: &Path) -> Result<Checked<'_>> {
         let invalid = |m: String| Err(RecipeError::Invalid(m));
-        if self.size == 0 || (self.arch == Arch::SegformerB0 && self.size % 32 != 0) {
+        if self.size == 0 || (self.arch == Arch::SegformerB0 && !self.size.is_multiple_of(32)) {
             return invalid(format!(
                 "--size must be a positive multiple of 32 (got {})",
                 self.size
