@@ -16,11 +16,19 @@ fn superpixels(c: &mut Criterion) {
     let s = frame();
     let mut g = c.benchmark_group("superpixels_640x480");
     g.sample_size(20);
-    for target in [300usize, 1000] {
+    for target in [300usize, 1000, 7600] {
         let p = DaspParams { target_count: Some(target), ..Default::default() };
         g.bench_function(format!("dasp_{target}"), |b| {
             b.iter(|| dasp(black_box(&s.rgb), black_box(&s.depth), &s.intrinsics, &p).unwrap())
         });
+        // The reference implementation's work: windows of ±3 seed radii, every row in every pass.
+        let m = DaspParams { window_factor: 3.0, early_row_stride: 1, ..p };
+        g.bench_function(format!("dasp_matched_{target}"), |b| {
+            b.iter(|| dasp(black_box(&s.rgb), black_box(&s.depth), &s.intrinsics, &m).unwrap())
+        });
+        if target == 7600 {
+            continue;
+        }
         let q = SlicParams { target_count: target, ..Default::default() };
         g.bench_function(format!("slic_{target}"), |b| {
             b.iter(|| slic(black_box(&s.rgb), None, &s.intrinsics, &q).unwrap())

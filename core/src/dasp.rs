@@ -422,7 +422,7 @@ pub fn dasp(
     let cloud = PointCloud::new(&depth, intrinsics, half);
     let (rho, r_eff) = density(&cloud, intrinsics, params);
     let seeds = seeds_error_diffusion(w, h, &rho, &cloud.depth_m);
-    let raw = cluster(rgb, &cloud, &seeds, r_eff, params, Assign::FOR_TARGET);
+    let raw = cluster(rgb, &cloud, &seeds, r_eff, params);
     let min_area = seeds
         .iter()
         .map(|s| std::f32::consts::PI * s.radius_px * s.radius_px)
@@ -447,7 +447,7 @@ struct Centre {
 /// Local iterative clustering; returns a raw label per pixel (`UNLABELLED` where no window
 /// reached). Distance (reference implementation's later variant):
 /// `c·|Δxyz|²/R² + (1−c)·[(1−nw)·|Δrgb|² + nw·(1 − n·n′)]`, RGB in [0, 1].
-fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &DaspParams, assign: Assign) -> Vec<u32> {
+fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &DaspParams) -> Vec<u32> {
     let (w, h) = (cloud.width, cloud.height);
     let n_px = w * h;
     let raw = rgb.as_raw();
@@ -477,10 +477,6 @@ fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &D
     // row's features stay cached while every window crossing it is applied, in centre order
     // (the same per-pixel comparisons, ties to the lower centre, as looping over centres).
     let mut dist = vec![f32::INFINITY; w];
-    // Chunk-major assignment: per row, the windows over each LANES-pixel chunk (CSR, list order).
-    let n_chunks = w.div_ceil(LANES);
-    let mut chunk_start = vec![0u32; n_chunks + 1];
-    let mut chunk_windows: Vec<u32> = Vec::new();
     let iterations = p.iterations.max(1);
     let mut acc = vec![[0f32; 12]; centres.len()];
     let mut windows: Vec<Window> = Vec::with_capacity(centres.len());
@@ -517,7 +513,7 @@ fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &D
                 wn * ct.n[2],
             ];
             let b = ws * dot3(ct.p, ct.p) + wc * dot3(ct.rgb, ct.rgb);
-            windows.push(Window { k: k as u32, x0, x1, y0, y1, v, b, vs: v.map(|c| [c; LANES]) });
+            windows.push(Window { k: k as u32, x0, x1, y0, y1, v, b });
         }
         // Windows per assigned row (compressed rows, centre order within a row).
         row_start.iter_mut().for_each(|v| *v = 0);
@@ -543,55 +539,13 @@ fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &D
             if list.is_empty() {
                 continue;
             }
+            dist.iter_mut().for_each(|d| *d = f32::INFINITY);
             let (frow, lrow) = (y * w, &mut label[y * w..(y + 1) * w]);
-            match assign {
-                Assign::Chunks => {
-                    chunk_start.iter_mut().for_each(|v| *v = 0);
-                    for &j in list {
-                        let win = &windows[j as usize];
-                        for c in win.x0 / LANES..=win.x1 / LANES {
-                            chunk_start[c + 1] += 1;
-                        }
-                    }
-                    for c in 0..n_chunks {
-                        chunk_start[c + 1] += chunk_start[c];
-                    }
-                    chunk_windows.clear();
-                    chunk_windows.resize(chunk_start[n_chunks] as usize, 0);
-                    let mut fill: Vec<u32> = chunk_start[..n_chunks].to_vec();
-                    for &j in list {
-                        let win = &windows[j as usize];
-                        for c in win.x0 / LANES..=win.x1 / LANES {
-                            chunk_windows[fill[c] as usize] = j;
-                            fill[c] += 1;
-                        }
-                    }
-                    for c in 0..n_chunks {
-                        let cl = &chunk_windows[chunk_start[c] as usize..chunk_start[c + 1] as usize];
-                        if cl.is_empty() {
-                            continue;
-                        }
-                        let x0 = c * LANES;
-                        let m = LANES.min(w - x0);
-                        let mut f = [[0f32; LANES]; 9];
-                        for (fl, v) in f.iter_mut().zip(&feat) {
-                            fl[..m].copy_from_slice(&v[frow + x0..frow + x0 + m]);
-                        }
-                        let mut l = [UNLABELLED; LANES];
-                        l[..m].copy_from_slice(&lrow[x0..x0 + m]);
-                        argmin_chunk(&windows, cl, x0, &f, &mut l);
-                        lrow[x0..x0 + m].copy_from_slice(&l[..m]);
-                    }
-                }
-                Assign::Spans => {
-                    dist.iter_mut().for_each(|d| *d = f32::INFINITY);
-                    for &j in list {
-                        let win = &windows[j as usize];
-                        let (a, b) = (win.x0, win.x1 + 1);
-                        let f = feat.map(|v| &v[frow + a..frow + b]);
-                        argmin_span(&win.v, win.b, win.k, f, &mut dist[a..b], &mut lrow[a..b]);
-                    }
-                }
+            for &j in list {
+                let win = &windows[j as usize];
+                let (a, b) = (win.x0, win.x1 + 1);
+                let f = feat.map(|v| &v[frow + a..frow + b]);
+                argmin_span(&win.v, win.b, win.k, f, &mut dist[a..b], &mut lrow[a..b]);
             }
         }
         if it + 1 == iterations {
@@ -647,8 +601,7 @@ fn cluster(rgb: &RgbImage, cloud: &PointCloud, seeds: &[Seed], r_eff: f32, p: &D
 }
 
 /// One cluster's search window in one iteration: centre index, pixel bounds (inclusive) and
-/// the arg-min form of its distance, `b − v·(x, y, z, r, g, b, nx, ny, nz)`; `vs` holds `v`
-/// repeated across the lanes of a chunk (vector loads instead of broadcasts).
+/// the arg-min form of its distance, `b − v·(x, y, z, r, g, b, nx, ny, nz)`.
 struct Window {
     k: u32,
     x0: usize,
@@ -657,75 +610,10 @@ struct Window {
     y1: usize,
     v: [f32; 9],
     b: f32,
-    vs: [[f32; LANES]; 9],
 }
 
-/// Pixels per chunk of the chunk-major assignment.
-const LANES: usize = 8;
-/// Lane indices as u32 (so that the lane compares stay 32-bit).
-const LANE: [u32; LANES] = [0, 1, 2, 3, 4, 5, 6, 7];
-
-/// How a row's pixels are assigned to the windows crossing it. Both make the same comparisons
-/// in the same order per pixel (windows in centre order, strict `<`, so ties go to the lower
-/// centre) and give the same labels.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Assign {
-    /// Chunk-major: for each chunk of `LANES` pixels, every window over it in turn, the best
-    /// distance and label kept in registers and stored once per chunk.
-    Chunks,
-    /// Window-major: each window's span of the row in turn, through a row buffer of best
-    /// distances. With AVX (`-C target-cpu=native`), LLVM 22 (rustc 1.95) folds its
-    /// load–select–store into masked stores (`vmaskmovps`, `vpmaskmovd`), which AMD Zen 1–3
-    /// run in microcode: DASP was 30 % slower there (llvm/llvm-project#213195).
-    Spans,
-}
-
-impl Assign {
-    /// Window-major on the SSE2 baseline (and wasm32), where it is 8–20 % faster than the
-    /// chunks; chunk-major where AVX is enabled, which the masked stores make window-major slow
-    /// on AMD Zen 1–3 (criterion, `-C target-cpu=native` on Zen 3: 46 ms against 56 ms for the
-    /// baseline build at 300 superpixels, where window-major took 41 against 31 ms).
-    const FOR_TARGET: Assign = if cfg!(target_feature = "avx") { Assign::Chunks } else { Assign::Spans };
-}
-
-/// Assigns one chunk of a row (`LANES` pixels from `x0`; features `f`, labels `l`, lanes past
-/// the row's end padded) to the windows `list` crossing it, in list order.
-#[inline(never)]
-#[cfg_attr(not(any(test, target_feature = "avx")), allow(dead_code))]
-fn argmin_chunk(windows: &[Window], list: &[u32], x0: usize, f: &[[f32; LANES]; 9], l: &mut [u32; LANES]) {
-    let mut best = [f32::INFINITY; LANES];
-    let mut lab = *l;
-    for &j in list {
-        let Some(win) = windows.get(j as usize) else { continue };
-        // Lanes `lo..hi` of this chunk lie in the window.
-        // (u32 arithmetic: widths are far below 2³², and 64-bit lane compares cost AVX2 extra.)
-        let c = x0 as u32;
-        let lo = (win.x0 as u32).saturating_sub(c).min(LANES as u32);
-        let hi = (win.x1 as u32).saturating_add(1).saturating_sub(c).min(LANES as u32);
-        let (vs, b, k) = (&win.vs, win.b, win.k);
-        for i in 0..LANES {
-            let dot = vs[0][i] * f[0][i]
-                + vs[1][i] * f[1][i]
-                + vs[2][i] * f[2][i]
-                + vs[3][i] * f[3][i]
-                + vs[4][i] * f[4][i]
-                + vs[5][i] * f[5][i]
-                + vs[6][i] * f[6][i]
-                + vs[7][i] * f[7][i]
-                + vs[8][i] * f[8][i];
-            let d = b - dot;
-            // Branch-free selects on the bits, as in `argmin_span` (an `if` is not vectorised).
-            let take = (LANE[i] >= lo) & (LANE[i] < hi) & (d < best[i]);
-            let m = 0u32.wrapping_sub(take as u32);
-            best[i] = f32::from_bits((d.to_bits() & m) | (best[i].to_bits() & !m));
-            lab[i] = (k & m) | (lab[i] & !m);
-        }
-    }
-    *l = lab;
-}
-
-/// Applies one window to a span of a row ([`Assign::Spans`]): where `b − v·f` beats `dist`,
-/// stores it and labels the pixel `k`. A separate function so the mutable spans are known not to alias the features
+/// Applies one window to a span of a row: where `b − v·f` beats `dist`, stores it and labels
+/// the pixel `k`. A separate function so the mutable spans are known not to alias the features
 /// and the loop vectorises.
 #[inline(never)]
 fn argmin_span(v: &[f32; 9], b: f32, k: u32, f: [&[f32]; 9], dist: &mut [f32], label: &mut [u32]) {
@@ -895,28 +783,6 @@ mod tests {
         let one = DaspParams { early_row_stride: 1, ..base };
         let zero = DaspParams { early_row_stride: 0, ..base };
         assert_eq!(dasp(&rgb, &d, &k, &one).unwrap().labels, dasp(&rgb, &d, &k, &zero).unwrap().labels);
-    }
-
-    #[test]
-    fn chunk_major_assignment_equals_the_window_major_one() {
-        // Same labels from both assignment orders, for widths that do and do not fill the last
-        // chunk, both strides, both window factors and a hole-ridden depth map.
-        for (w, h, seed) in [(64usize, 48usize, 1u64), (101, 37, 2), (7, 5, 3), (160, 120, 4)] {
-            let mut r = Rng::new(seed);
-            let depth: Vec<f32> = (0..w * h).map(|i| if r.below(9) == 0 { 0.0 } else { 0.8 + (i % w) as f32 * 0.02 + r.f32() }).collect();
-            let d = DepthMap::from_raw(w, h, depth, DepthScale::Metric).unwrap();
-            let rgb = textured(w, h, seed);
-            let k = Intrinsics::default_for(w, h);
-            for (wf, stride, target) in [(2.0, 2, 40), (3.0, 1, 40), (3.0, 2, 300), (1.0, 1, 5)] {
-                let p = DaspParams { window_factor: wf, early_row_stride: stride, target_count: Some(target), ..Default::default() };
-                let cloud = PointCloud::new(&d, &k, 2);
-                let (rho, r_eff) = density(&cloud, &k, &p);
-                let seeds = seeds_error_diffusion(w, h, &rho, &cloud.depth_m);
-                let a = cluster(&rgb, &cloud, &seeds, r_eff, &p, Assign::Chunks);
-                let b = cluster(&rgb, &cloud, &seeds, r_eff, &p, Assign::Spans);
-                assert_eq!(a, b, "{w}x{h} window {wf} stride {stride} target {target}");
-            }
-        }
     }
 
     #[test]
