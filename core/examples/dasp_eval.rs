@@ -83,8 +83,8 @@ struct Score {
 }
 
 fn score(s: &mut Score, labels: &LabelMap, f: &Frame, tol: usize) {
-    s.br = s.br.add(boundary_recall(labels, &f.classes, tol).expect("same size"));
-    s.ue = s.ue.add(undersegmentation_error(labels, &f.gt).expect("same size"));
+    s.br = s.br + boundary_recall(labels, &f.classes, tol).expect("same size");
+    s.ue = s.ue + undersegmentation_error(labels, &f.gt).expect("same size");
     s.n_sp.push(labels.as_slice().iter().copied().collect::<HashSet<u32>>().len());
 }
 

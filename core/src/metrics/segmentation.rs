@@ -9,6 +9,7 @@
 //! their neighbours boundary pixels, and they are left out of the undersegmentation sums.
 
 use std::collections::HashMap;
+use std::ops::Add;
 
 use crate::image::{check_same_size, ImageError, LabelMap};
 
@@ -34,8 +35,12 @@ impl BoundaryRecall {
             self.hits as f64 / self.total as f64
         }
     }
-    /// Pooled counts of two frames.
-    pub fn add(self, o: BoundaryRecall) -> BoundaryRecall {
+}
+
+/// Pooled counts of two frames.
+impl Add for BoundaryRecall {
+    type Output = BoundaryRecall;
+    fn add(self, o: BoundaryRecall) -> BoundaryRecall {
         BoundaryRecall { hits: self.hits + o.hits, total: self.total + o.total }
     }
 }
@@ -60,8 +65,12 @@ impl Undersegmentation {
             self.leaked as f64 / self.counted as f64
         }
     }
-    /// Pooled counts of two frames.
-    pub fn add(self, o: Undersegmentation) -> Undersegmentation {
+}
+
+/// Pooled counts of two frames.
+impl Add for Undersegmentation {
+    type Output = Undersegmentation;
+    fn add(self, o: Undersegmentation) -> Undersegmentation {
         Undersegmentation { leaked: self.leaked + o.leaked, counted: self.counted + o.counted }
     }
 }
