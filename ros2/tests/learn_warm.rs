@@ -19,24 +19,12 @@ use std::time::{Duration, Instant};
 
 use freespace_core::drive::{Drive, DriveParams};
 use freespace_core::image::{Mask, RgbImage};
-use freespace_core::metrics::confusion;
-use freespace_labeller::models::SegmenterModel;
 use freespace_ros2::learn::{LearnConfig, LearnPaths, Learner};
 use freespace_ros2::params::{Method, Params};
 use freespace_ros2::process::Engine;
 
 mod drive_common;
-use drive_common::{feed, linked_models, real_models, session, SEGMENTER};
-
-fn mean_iou(model: &Path, frames: &[(RgbImage, Mask)]) -> f64 {
-    let mut s = SegmenterModel::open(model, &session()).unwrap();
-    let mut sum = 0.0;
-    for (rgb, gt) in frames {
-        let seg = s.predict(rgb).unwrap();
-        sum += confusion(&seg.argmax, gt, None).unwrap().iou();
-    }
-    sum / frames.len() as f64
-}
+use drive_common::{feed, linked_models, mean_iou, real_models, SEGMENTER};
 
 fn run(warm: bool) {
     let Some(real) = real_models(&["deeplabv3_ade20k"]) else { return };

@@ -6,6 +6,9 @@
 use std::path::{Path, PathBuf};
 
 use freespace_core::drive::{Drive, Event};
+use freespace_core::image::{Mask, RgbImage};
+use freespace_core::metrics::confusion;
+use freespace_labeller::models::SegmenterModel;
 use freespace_labeller::runtime::SessionConfig;
 use freespace_logs::msgs::LaserScan;
 use freespace_ros2::learn::Learner;
@@ -68,4 +71,15 @@ pub fn feed(learner: &Learner, drive: &Drive, ev: Event) -> Option<usize> {
         }
         Event::Frame(i) => Some(i),
     }
+}
+
+/// Mean IoU of the segmenter folder `model` over `frames` (photo, exact free-space mask).
+pub fn mean_iou(model: &Path, frames: &[(RgbImage, Mask)]) -> f64 {
+    let mut s = SegmenterModel::open(model, &session()).unwrap();
+    let mut sum = 0.0;
+    for (rgb, gt) in frames {
+        let seg = s.predict(rgb).unwrap();
+        sum += confusion(&seg.argmax, gt, None).unwrap().iou();
+    }
+    sum / frames.len() as f64
 }
