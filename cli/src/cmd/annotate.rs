@@ -235,15 +235,7 @@ fn progress_bar(quiet: bool) -> ProgressBar {
 pub fn run(a: AnnotateArgs) -> Result<bool> {
     let cfg = a.config().map_err(|e| Usage(format!("{e:#}")))?;
     let fleet = Fleet::new(&a.fleet, "annotate")?;
-    let inputs: Vec<Location> = a.logs.iter().map(|s| fleet.location(s)).collect::<Result<_>>()?;
-    for l in &inputs {
-        if let Location::Local(p) = l {
-            if !p.exists() {
-                return Err(Usage(format!("{} does not exist; pass .bag / .mcap files, rosbag2 folders or object-store prefixes", p.display())).into());
-            }
-        }
-    }
-    let all = units::list_units(&inputs, &["bag", "mcap"]).map_err(Usage::from)?;
+    let (inputs, all) = fleet.log_units(&a.logs)?;
     let out = fleet.location(&a.out)?;
     let bar = progress_bar(a.quiet);
     if a.out.to_ascii_lowercase().ends_with(".mcap") {

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use freespace_batch::scratch::{self, Scratch};
+use freespace_batch::units::{self, Unit};
 use freespace_batch::{exit, shard, Location, ShardSpec, StoreError, Stores};
 use serde_json::Value;
 
@@ -64,6 +65,26 @@ impl Fleet {
     /// Parses a location (usage error when it cannot be).
     pub fn location(&self, s: &str) -> Result<Location> {
         Ok(self.stores.location(s).map_err(Usage::from)?)
+    }
+
+    /// The robot logs named on the command line (`.bag` / `.mcap` files, rosbag2 folders,
+    /// object-store prefixes): their locations and every log under them as a shard unit. A
+    /// local path that does not exist is a usage error.
+    pub fn log_units(&self, logs: &[String]) -> Result<(Vec<Location>, Vec<Unit>)> {
+        let inputs: Vec<Location> = logs.iter().map(|s| self.location(s)).collect::<Result<_>>()?;
+        for l in &inputs {
+            if let Location::Local(p) = l {
+                if !p.exists() {
+                    return Err(Usage(format!(
+                        "{} does not exist; pass .bag / .mcap files, rosbag2 folders or object-store prefixes",
+                        p.display()
+                    ))
+                    .into());
+                }
+            }
+        }
+        let units = units::list_units(&inputs, &["bag", "mcap"]).map_err(Usage::from)?;
+        Ok((inputs, units))
     }
 
     /// A fresh scratch sub-folder (`a/b` creates both levels).

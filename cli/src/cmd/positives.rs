@@ -195,15 +195,7 @@ fn list(fleet: &Fleet, inputs: &[Location], all: &[Unit]) -> Result<()> {
 /// Runs `freespace positives`; returns whether every log was read to its end.
 pub fn run(a: PositivesArgs) -> Result<bool> {
     let fleet = Fleet::new(&a.fleet, "positives")?;
-    let inputs: Vec<Location> = a.logs.iter().map(|s| fleet.location(s)).collect::<Result<_>>()?;
-    for l in &inputs {
-        if let Location::Local(p) = l {
-            if !p.exists() {
-                return Err(Usage(format!("{} does not exist; pass .bag / .mcap files, rosbag2 folders or object-store prefixes", p.display())).into());
-            }
-        }
-    }
-    let all = units::list_units(&inputs, &["bag", "mcap"]).map_err(Usage::from)?;
+    let (inputs, all) = fleet.log_units(&a.logs)?;
     let no_topics = a.rules.image_topic.is_none() && a.rules.wheel_topic.is_none() && a.rules.laser_topic.is_none() && !a.auto;
     if no_topics || a.out.is_none() && !a.dry_run {
         list(&fleet, &inputs, &all)?;
