@@ -291,6 +291,8 @@ fn bad_inputs_are_one_line_errors_before_any_work() {
         (vec!["label", empty.to_str().unwrap(), "--out", out_s], &none, vec!["no PNG or JPEG photos", "empty"]),
         (vec!["label", "/no/such/photos", "--out", out_s], &none, vec!["/no/such/photos", "does not exist"]),
         (vec!["eval", "--pred", "gs:///masks", "--gt", photos_s], &none, vec!["gs:///masks", "no bucket"]),
+        (vec!["positives", "/no/such/drive.mcap", "--auto", "--out", out_s], &none, vec!["/no/such/drive.mcap", "does not exist"]),
+        (vec!["annotate", "/no/such/drive.mcap", "--out", out_s], &none, vec!["/no/such/drive.mcap", "does not exist"]),
         (vec!["eval", "--pred", photos_s, "--gt", photos_s, "--shard", "x"], &none, vec!["\"x\"", "I/N"]),
     ];
     for (mut args, env, says) in cases {
