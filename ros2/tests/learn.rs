@@ -30,9 +30,7 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
 fn the_node_learns_the_building_it_drives_through() {
     let Some(real) = real_models(&["deeplabv3_ade20k"]) else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let models = tmp.path().join("models");
-    std::fs::create_dir(&models).unwrap();
-    linked_models(&real, &models);
+    let models = linked_models(&real, tmp.path());
     let initial = models.join(SEGMENTER);
 
     let drive = Drive::new(&DriveParams { seed: 11, duration_s: 100.0, width: 320, height: 240, camera_hz: 5.0, ..DriveParams::default() });

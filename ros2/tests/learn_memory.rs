@@ -17,9 +17,7 @@ use drive_common::{feed, linked_models, real_models, rss_mb, session, SEGMENTER}
 fn memory_stays_bounded_over_a_long_drive() {
     let Some(real) = real_models(&[]) else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let models = tmp.path().join("models");
-    std::fs::create_dir(&models).unwrap();
-    linked_models(&real, &models);
+    let models = linked_models(&real, tmp.path());
     let initial = models.join(SEGMENTER);
     let drive = Drive::new(&DriveParams { seed: 3, duration_s: 900.0, width: 160, height: 120, camera_hz: 10.0, ..DriveParams::default() });
     let cfg = LearnConfig { every: usize::MAX, keep: 50, queue: 8, ..LearnConfig::default() };

@@ -29,9 +29,7 @@ use drive_common::{feed, linked_models, mean_iou, real_models, SEGMENTER};
 fn run(warm: bool) {
     let Some(real) = real_models(&["deeplabv3_ade20k"]) else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let models = tmp.path().join("models");
-    std::fs::create_dir(&models).unwrap();
-    linked_models(&real, &models);
+    let models = linked_models(&real, tmp.path());
     let initial = models.join(SEGMENTER);
     let drive = Drive::new(&DriveParams { seed: 11, duration_s: 240.0, width: 320, height: 240, camera_hz: 5.0, ..DriveParams::default() });
     let cfg = LearnConfig { every: 40, queue: 4096, warm_start: warm, ..LearnConfig::default() };

@@ -29,14 +29,18 @@ pub fn real_models(need: &[&str]) -> Option<PathBuf> {
     }
 }
 
-/// A models directory of links to the installed models, which the learner may install into.
-pub fn linked_models(real: &Path, dir: &Path) {
+/// `<tmp>/models`, a models directory of links to the installed models, which the learner may
+/// install into.
+pub fn linked_models(real: &Path, tmp: &Path) -> PathBuf {
+    let dir = tmp.join("models");
+    std::fs::create_dir(&dir).unwrap();
     for e in std::fs::read_dir(real).unwrap() {
         let e = e.unwrap();
         if e.path().join("manifest.toml").is_file() {
             std::os::unix::fs::symlink(e.path(), dir.join(e.file_name())).unwrap();
         }
     }
+    dir
 }
 
 /// One ONNX Runtime thread, no spinning.
