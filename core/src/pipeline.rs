@@ -446,10 +446,7 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         let seed: Vec<bool> = free.iter().zip(&prior).map(|(&f, &v)| f && v >= p.cues.plane_fill_seed).collect();
         let labels = sp.labels.as_slice();
         let px_score: Vec<f32> = labels.iter().map(|&l| prior.get(l as usize).copied().unwrap_or(0.0)).collect();
-        let fill = plane_fill(&sp, fit, &raised, &seed, None, &px_score, &raw_mask, &p.cues);
-        for (m, f) in raw_mask.as_mut_slice().iter_mut().zip(fill.as_slice()) {
-            *m |= *f;
-        }
+        plane_fill(&sp, fit, &raised, &seed, None, &px_score, &mut raw_mask, &p.cues);
     }
     let mut fused_score = None;
     // With a semantic prior the decision is made per pixel: the segmenter's boundaries are
@@ -488,10 +485,7 @@ pub fn run(input: &PipelineInput<'_>, p: &PipelineParams) -> Result<PipelineOutp
         raw_mask = hysteresis(w, h, &score, p.cues.threshold, p.cues.hysteresis_low.min(p.cues.threshold));
         if let (true, Some(fit)) = (p.cues.plane_fill, &ground) {
             let seed: Vec<bool> = per_superpixel_mean(&members, &score).iter().map(|&v| v >= p.cues.plane_fill_seed).collect();
-            let fill = plane_fill(&sp, fit, &raised, &seed, Some(sem_sp), &score, &raw_mask, &p.cues);
-            for (m, f) in raw_mask.as_mut_slice().iter_mut().zip(fill.as_slice()) {
-                *m |= *f;
-            }
+            plane_fill(&sp, fit, &raised, &seed, Some(sem_sp), &score, &mut raw_mask, &p.cues);
         }
         fused_score = Some(score);
     }
@@ -535,8 +529,8 @@ fn on_raised(sp: &Superpixels, planes: &FloorPlanes, g: &GroundParams) -> Vec<bo
         .collect()
 }
 
-/// Floors that look like walls (issue 22, [`CueParams::plane_fill`]): the pixels the plane
-/// calls floor where the prior does not. A superpixel is on the plane when it has depth, its
+/// Floors that look like walls (issue 22, [`CueParams::plane_fill`]): adds to `free` the
+/// pixels the plane calls floor where the prior does not. A superpixel is on the plane when it has depth, its
 /// height is within `plane_fill_band` camera heights of the floor plane, its normal agrees
 /// (`plane_fill_min_cos`), it is not on a raised surface and (with a prior, `semantic`) its
 /// mean prior is at least `plane_fill_min_prior`. On-plane superpixels reached from a `seed`
@@ -554,9 +548,9 @@ fn plane_fill(
     seed: &[bool],
     semantic: Option<&[f32]>,
     score: &[f32],
-    free: &Mask,
+    free: &mut Mask,
     c: &CueParams,
-) -> Mask {
+) {
     let (w, h) = (sp.labels.width(), sp.labels.height());
     let n = sp.len();
     let on: Vec<bool> = ground_cues(sp, fit)
@@ -571,7 +565,7 @@ fn plane_fill(
         })
         .collect();
     if !on.iter().any(|&o| o) {
-        return Mask::new(w, h);
+        return;
     }
     let adj = sp.adjacency();
     let mut reached = vec![false; n];
@@ -612,10 +606,21 @@ fn plane_fill(
             out[i] = !free_px[i] && reached[l] && on[l] && y + 1 > lowest[x];
         }
     }
-    if c.plane_fill_enclosed <= 0.0 || !out.iter().any(|&o| o) {
-        return m;
+    if c.plane_fill_enclosed > 0.0 && out.iter().any(|&o| o) {
+        keep_floor_like_regions(sp, &mut m, free, c);
     }
-    let comps = crate::postprocess::connected_components(&m, crate::postprocess::Connectivity::Four);
+    for (f, &o) in free.as_mut_slice().iter_mut().zip(m.as_slice()) {
+        *f |= o;
+    }
+}
+
+/// The plane fill's region test: keeps the candidate regions of `m` whose outline is mostly
+/// `free` space or the image's bottom and sides and whose colour is the free rim's.
+fn keep_floor_like_regions(sp: &Superpixels, m: &mut Mask, free: &Mask, c: &CueParams) {
+    let (w, h) = (sp.labels.width(), sp.labels.height());
+    let labels = sp.labels.as_slice();
+    let free_px = free.as_slice();
+    let comps = crate::postprocess::connected_components(m, crate::postprocess::Connectivity::Four);
     let out = m.as_mut_slice();
     // Keep the candidate regions whose outline is mostly free space or the image's bottom and
     // sides (a hole in the floor), not those that border obstacles (a wall's foot, a person).
@@ -678,7 +683,6 @@ fn plane_fill(
             *o = keep.get(l as usize).copied().unwrap_or(false);
         }
     }
-    m
 }
 
 /// Ground likelihood per superpixel: a Gaussian in height above the plane (in camera
